@@ -1,0 +1,172 @@
+"""Run configuration: scenario (the world's physics and noise), filter variant, and run settings.
+
+Everything that decides a run's output lives in :class:`RunConfig`, which round-trips through a
+plain dict (JSON, msgpack, MCAP metadata) so that a recording carries what is needed to replay it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SCENARIO_PACKAGE = "swarmslam.common.scenarios"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Vehicle, sensor and noise parameters (Bailey's defaults unless a preset says otherwise)."""
+
+    name: str = "bailey"
+    description: str = ""
+    motion_model: str = "bicycle"
+    speed: float = 3.0
+    wheelbase: float = 4.0
+    max_steer_deg: float = 30.0
+    steer_rate_deg: float = 20.0
+    dt: float = 0.025
+    scan_every: int = 8
+    max_range: float = 30.0
+    fov_deg: float = 180.0
+    at_waypoint: float = 1.0
+    loops: int = 2
+    sigma_v: float = 0.3
+    sigma_steer_deg: float = 3.0
+    sigma_r: float = 0.1
+    sigma_b_deg: float = 1.0
+    filter_sigma_r: float | None = None
+    filter_sigma_b_deg: float | None = None
+    filter_sigma_v: float | None = None
+    filter_sigma_steer_deg: float | None = None
+
+    def q_true(self) -> np.ndarray:
+        """Control noise covariance of the simulator (V, steer)."""
+        return np.diag([self.sigma_v**2, np.deg2rad(self.sigma_steer_deg) ** 2])
+
+    def r_true(self) -> np.ndarray:
+        """Measurement noise covariance of the simulator (range, bearing)."""
+        return np.diag([self.sigma_r**2, np.deg2rad(self.sigma_b_deg) ** 2])
+
+    def q_filter(self) -> np.ndarray:
+        """Control noise covariance the filter assumes (the truth unless the preset says not)."""
+        sv = self.sigma_v if self.filter_sigma_v is None else self.filter_sigma_v
+        sg = self.sigma_steer_deg if self.filter_sigma_steer_deg is None else self.filter_sigma_steer_deg
+        return np.diag([sv**2, np.deg2rad(sg) ** 2])
+
+    def r_filter(self) -> np.ndarray:
+        """Initial measurement noise covariance of the filter."""
+        sr = self.sigma_r if self.filter_sigma_r is None else self.filter_sigma_r
+        sb = self.sigma_b_deg if self.filter_sigma_b_deg is None else self.filter_sigma_b_deg
+        return np.diag([sr**2, np.deg2rad(sb) ** 2])
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """The estimator: sampler, R adaptation and their parameters (see README for the defaults)."""
+
+    variant: str = "fastslam1"
+    particles: int = 100
+    sampler: str = "prior"  # prior | pso | fastslam2
+    weighting: str = "paper"  # paper | corrected (PSO only)
+    swarms: int = 1
+    pso_threshold_quantile: float = 0.99
+    pso_max_iter: int = 10
+    adapt_r: str = "static"  # static | anfis | covmatch
+    window: int = 200
+    anfis_learning_rate: float = 0.01
+    r_floor_sigma: tuple[float, float] = (0.001, 0.01)
+    resample_fraction: float = 0.75
+    known_map: bool = False
+    gate_probability: float | None = None
+
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "fastslam1": {"sampler": "prior", "adapt_r": "static"},
+    "fastslam2": {"sampler": "fastslam2", "adapt_r": "static"},
+    "pso": {"sampler": "pso", "adapt_r": "static"},
+    "anfis": {"sampler": "prior", "adapt_r": "anfis"},
+    "nf-pso": {"sampler": "pso", "adapt_r": "anfis"},
+    "covmatch": {"sampler": "prior", "adapt_r": "covmatch"},
+}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One run: its id, seed, world source, scenario and filter."""
+
+    run_id: str = "run"
+    seed: int = 1
+    world: str = "default"
+    scenario: Scenario = field(default_factory=Scenario)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RunConfig:
+        sc = dict(d.get("scenario", {}))
+        fc = dict(d.get("filter", {}))
+        if "r_floor_sigma" in fc:
+            fc["r_floor_sigma"] = tuple(fc["r_floor_sigma"])
+        return cls(
+            run_id=str(d.get("run_id", "run")),
+            seed=int(d.get("seed", 1)),
+            world=str(d.get("world", "default")),
+            scenario=Scenario(**sc),
+            filter=FilterConfig(**fc),
+        )
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+
+def list_scenarios() -> dict[str, str]:
+    """Names and descriptions of the presets shipped with the package."""
+    out = {}
+    for entry in sorted(resources.files(SCENARIO_PACKAGE).iterdir(), key=lambda p: p.name):
+        if entry.name.endswith(".json"):
+            d = json.loads(entry.read_text())
+            out[d["name"]] = d.get("description", "")
+    return out
+
+
+def load_scenario(name_or_path: str, **overrides: Any) -> Scenario:
+    """A shipped preset by name, or a user's JSON file of Scenario fields; then ``overrides``."""
+    path = Path(name_or_path)
+    if path.suffix == ".json" and path.exists():
+        d = json.loads(path.read_text())
+    else:
+        entry = resources.files(SCENARIO_PACKAGE) / f"{name_or_path}.json"
+        if not entry.is_file():
+            known = ", ".join(list_scenarios())
+            raise ValueError(f"unknown scenario {name_or_path!r}: use one of {known} or a .json file")
+        d = json.loads(entry.read_text())
+    unknown = set(d) - {f.name for f in dataclasses.fields(Scenario)}
+    if unknown:
+        raise ValueError(f"scenario {name_or_path!r} has unknown fields: {sorted(unknown)}")
+    d.update({k: v for k, v in overrides.items() if v is not None})
+    return Scenario(**d)
+
+
+def make_filter_config(variant: str = "fastslam1", **overrides: Any) -> FilterConfig:
+    """A named variant's filter settings with explicit options on top (``None`` means unset)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}: use one of {', '.join(VARIANTS)}")
+    d: dict[str, Any] = {"variant": variant, **VARIANTS[variant]}
+    d.update({k: v for k, v in overrides.items() if v is not None})
+    fc = FilterConfig(**d)
+    if fc.sampler not in ("prior", "pso", "fastslam2"):
+        raise ValueError(f"unknown sampler {fc.sampler!r}: use prior, pso or fastslam2")
+    if fc.weighting not in ("paper", "corrected"):
+        raise ValueError(f"unknown weighting {fc.weighting!r}: use paper or corrected")
+    if fc.adapt_r not in ("static", "anfis", "covmatch"):
+        raise ValueError(f"unknown adapt_r {fc.adapt_r!r}: use static, anfis or covmatch")
+    if fc.particles < 1 or fc.swarms < 1 or fc.swarms > fc.particles:
+        raise ValueError("need particles >= 1 and 1 <= swarms <= particles")
+    return fc

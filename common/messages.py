@@ -1,0 +1,189 @@
+"""Every topic's fields, and the one place messages are encoded, decoded and validated.
+
+A message is a dict. Every message has ``seq`` (the publisher's per-topic sequence number,
+from 0). Arrays are float64 or int64 numpy arrays with the shapes below; letters name sizes that
+must agree within one message (M particles, K landmarks in a prior, n measurements, ...).
+A message that fails any check raises :class:`MessageError` naming the topic and the reason;
+services count and log it and keep running.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from swarmslam.common import codec
+
+F, I, S, B, D, ANY = "float", "int", "str", "bool", "dict", "any"
+
+
+def A(dtype: str, *shape: int | str) -> tuple[str, str, tuple[int | str, ...]]:
+    """Array field spec: dtype 'f8' or 'i8', shape of ints and size letters."""
+    return ("array", dtype, shape)
+
+
+OPT = "?"  # suffix on a field name: may be absent or None
+
+SCHEMAS: dict[str, dict[str, Any]] = {
+    # simulator (or importer) -> everyone
+    "world": {
+        "name": S,
+        "landmarks": A("f8", "N", 2),
+        "ids": A("i8", "N"),
+        "waypoints": A("f8", "W", 2),
+        "start_pose": A("f8", 3),
+        "motion_model": S,
+        "wheelbase": F,
+        "r_true?": A("f8", 2, 2),
+    },
+    "control": {"step": I, "t": F, "dt": F, "u": A("f8", 2), "scan_follows": B, "last": B},
+    "truth": {"step": I, "t": F, "pose": A("f8", 3)},
+    "scan": {"scan": I, "step": I, "t": F, "ids": A("i8", "n"), "z": A("f8", "n", 2)},
+    # mapper -> pose filter
+    "map_prior": {
+        "scan": I,
+        "step": I,
+        "ids": A("i8", "K"),
+        "mean": A("f8", "M", "K", 2),
+        "cov": A("f8", "M", "K", 2, 2),
+        "r": A("f8", 2, 2),
+    },
+    # pose filter -> mapper, evaluator
+    "particles": {
+        "scan": I,
+        "step": I,
+        "t": F,
+        "poses": A("f8", "M", 3),
+        "logw": A("f8", "M"),
+        "ancestors": A("i8", "M"),
+        "resampled": B,
+        "neff": F,
+        "stats": D,
+    },
+    "pose": {"step": I, "t": F, "mean": A("f8", 3), "cov": A("f8", 3, 3), "best": A("f8", 3), "neff": F},
+    # mapper -> evaluator
+    "map": {
+        "scan": I,
+        "step": I,
+        "t": F,
+        "ids": A("i8", "K"),
+        "mean": A("f8", "K", 2),
+        "cov": A("f8", "K", 2, 2),
+        "r": A("f8", 2, 2),
+        "stats": D,
+    },
+    # evaluator -> everyone
+    "metrics": {
+        "scan": I,
+        "step": I,
+        "t": F,
+        "pos_err": F,
+        "head_err_deg": F,
+        "best_pos_err": F,
+        "nees": F,
+        "map_rmse": F,
+        "landmarks": I,
+    },
+    "summary": {"summary": D},
+    # every service -> supervisor, recorder
+    "status": {"service": S, "state": S, "scan": I, "counters": D, "detail": S},
+}
+
+# Topics whose bytes must be reproduced by replay (simulator inputs are copied, not recomputed).
+OUTPUT_TOPICS = ("map_prior", "particles", "pose", "map", "metrics", "summary")
+INPUT_TOPICS = ("world", "control", "truth", "scan")
+MAX_SIZE = 10_000_000  # no array dimension may claim more than this
+
+
+class MessageError(ValueError):
+    """A rejected message: ``topic`` and ``reason`` say which and why."""
+
+    def __init__(self, topic: str, reason: str) -> None:
+        super().__init__(f"{topic}: {reason}")
+        self.topic = topic
+        self.reason = reason
+
+
+def _check_field(topic: str, name: str, spec: Any, value: Any, sizes: dict[str, int]) -> None:
+    if spec == ANY:
+        return
+    if spec == F:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise MessageError(topic, f"field {name!r} must be a number, got {type(value).__name__}")
+        if not np.isfinite(value):
+            raise MessageError(topic, f"field {name!r} is not finite")
+        return
+    if spec == I:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise MessageError(topic, f"field {name!r} must be an integer, got {type(value).__name__}")
+        if not -(2**62) < value < 2**62:
+            raise MessageError(topic, f"field {name!r} is out of range")
+        return
+    if spec in (S, B, D):
+        want = {S: str, B: bool, D: dict}[spec]
+        if not isinstance(value, want):
+            raise MessageError(topic, f"field {name!r} must be {want.__name__}, got {type(value).__name__}")
+        return
+    _, dtype, shape = spec
+    if not isinstance(value, np.ndarray):
+        raise MessageError(topic, f"field {name!r} must be an array, got {type(value).__name__}")
+    if value.dtype != np.dtype("<" + dtype):
+        raise MessageError(topic, f"field {name!r} must have dtype {dtype}, got {value.dtype}")
+    if value.ndim != len(shape):
+        raise MessageError(topic, f"field {name!r} must have {len(shape)} dimensions, got shape {value.shape}")
+    for dim, want_dim in zip(value.shape, shape):
+        if isinstance(want_dim, int):
+            if dim != want_dim:
+                raise MessageError(topic, f"field {name!r} has shape {value.shape}, expected {shape}")
+        else:
+            if dim > MAX_SIZE:
+                raise MessageError(topic, f"field {name!r} size {want_dim}={dim} is too large")
+            if sizes.setdefault(want_dim, dim) != dim:
+                raise MessageError(
+                    topic, f"field {name!r} has {want_dim}={dim}, other fields say {want_dim}={sizes[want_dim]}"
+                )
+    if dtype == "f8" and not np.isfinite(value).all():
+        raise MessageError(topic, f"field {name!r} holds NaN or inf")
+
+
+def validate(topic: str, msg: Any) -> dict[str, Any]:
+    """Check ``msg`` against the topic's schema; return it or raise :class:`MessageError`."""
+    schema = SCHEMAS.get(topic)
+    if schema is None:
+        raise MessageError(topic, "unknown topic")
+    if not isinstance(msg, dict):
+        raise MessageError(topic, f"message must be a map, got {type(msg).__name__}")
+    seq = msg.get("seq")
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 2**62:
+        raise MessageError(topic, "missing or invalid 'seq'")
+    sizes: dict[str, int] = {}
+    allowed = {"seq"}
+    for key, spec in schema.items():
+        optional = key.endswith(OPT)
+        name = key.rstrip(OPT)
+        allowed.add(name)
+        if name not in msg or (optional and msg[name] is None):
+            if optional:
+                continue
+            raise MessageError(topic, f"missing field {name!r}")
+        _check_field(topic, name, spec, msg[name], sizes)
+    extra = set(msg) - allowed
+    if extra:
+        raise MessageError(topic, f"unexpected fields {sorted(map(str, extra))}")
+    return msg
+
+
+def encode(topic: str, msg: dict[str, Any]) -> bytes:
+    """Validate and encode a message for ``topic``. Raises MessageError on a bad message."""
+    validate(topic, msg)
+    return codec.pack(msg)
+
+
+def decode(topic: str, data: bytes) -> dict[str, Any]:
+    """Decode and validate bytes received on ``topic``. Raises MessageError on any defect."""
+    try:
+        msg = codec.unpack(bytes(data))
+    except codec.DecodeError as exc:
+        raise MessageError(topic, str(exc)) from None
+    return validate(topic, msg)

@@ -1,0 +1,203 @@
+"""Motion and measurement models, vectorised over particles.
+
+Pure numpy, no I/O. Poses are arrays of shape (..., 3) holding (x, y, phi); landmarks (..., 2).
+Equation numbers refer to the paper in ``shared/paper`` (eqs. 45-46) and to Bailey's FastSLAM
+simulator, whose functions are named where they are ported.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+TWO_PI = 2.0 * np.pi
+
+
+def wrap(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap angles to [-pi, pi] as Bailey's ``pi_to_pi`` does (mod 2 pi, then shift)."""
+    a = np.mod(angle, TWO_PI)
+    return np.where(a > np.pi, a - TWO_PI, a)
+
+
+# --- bicycle model (Bailey's vehicle_model, paper eq. 45) -----------------------------------
+
+
+def bicycle_predict(
+    pose: np.ndarray, v: np.ndarray | float, g: np.ndarray | float, wheelbase: float, dt: float
+) -> np.ndarray:
+    """Move poses (..., 3) by speed ``v`` and steer ``g`` for ``dt`` (Bailey's vehicle_model)."""
+    x, y, phi = pose[..., 0], pose[..., 1], pose[..., 2]
+    vdt = v * dt
+    out = np.empty(np.broadcast(x, np.asarray(vdt)).shape + (3,))
+    out[..., 0] = x + vdt * np.cos(g + phi)
+    out[..., 1] = y + vdt * np.sin(g + phi)
+    out[..., 2] = wrap(phi + vdt * np.sin(g) / wheelbase)
+    return out
+
+
+def bicycle_jacobians(
+    pose: np.ndarray, v: float, g: float, wheelbase: float, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of ``bicycle_predict`` w.r.t. pose (..., 3, 3) and control (..., 3, 2)."""
+    phi = pose[..., 2]
+    s, c = np.sin(g + phi), np.cos(g + phi)
+    shape = phi.shape
+    gv = np.zeros(shape + (3, 3))
+    gv[..., 0, 0] = gv[..., 1, 1] = gv[..., 2, 2] = 1.0
+    gv[..., 0, 2] = -v * dt * s
+    gv[..., 1, 2] = v * dt * c
+    gu = np.zeros(shape + (3, 2))
+    gu[..., 0, 0] = dt * c
+    gu[..., 0, 1] = -v * dt * s
+    gu[..., 1, 0] = dt * s
+    gu[..., 1, 1] = v * dt * c
+    gu[..., 2, 0] = dt * np.sin(g) / wheelbase
+    gu[..., 2, 1] = v * dt * np.cos(g) / wheelbase
+    return gv, gu
+
+
+# --- range-bearing sensor (paper eq. 46, Bailey's compute_jacobians) ------------------------
+
+
+def observe(pose: np.ndarray, lm: np.ndarray) -> np.ndarray:
+    """Predicted range and bearing (..., 2) of landmarks ``lm`` (..., 2) seen from ``pose``.
+
+    ``pose`` broadcasts against ``lm`` with a trailing landmark axis, e.g. pose (M, 1, 3) and
+    lm (M, K, 2). The bearing is wrapped.
+    """
+    dx = lm[..., 0] - pose[..., 0]
+    dy = lm[..., 1] - pose[..., 1]
+    out = np.empty(dx.shape + (2,))
+    out[..., 0] = np.hypot(dx, dy)
+    out[..., 1] = wrap(np.arctan2(dy, dx) - pose[..., 2])
+    return out
+
+
+def observe_jacobians(pose: np.ndarray, lm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted measurement and its Jacobians w.r.t. pose (..., 2, 3) and landmark (..., 2, 2)."""
+    dx = lm[..., 0] - pose[..., 0]
+    dy = lm[..., 1] - pose[..., 1]
+    d2 = dx * dx + dy * dy
+    d = np.sqrt(d2)
+    zp = np.empty(dx.shape + (2,))
+    zp[..., 0] = d
+    zp[..., 1] = wrap(np.arctan2(dy, dx) - pose[..., 2])
+    hv = np.zeros(dx.shape + (2, 3))
+    hv[..., 0, 0] = -dx / d
+    hv[..., 0, 1] = -dy / d
+    hv[..., 1, 0] = dy / d2
+    hv[..., 1, 1] = -dx / d2
+    hv[..., 1, 2] = -1.0
+    hf = np.empty(dx.shape + (2, 2))
+    hf[..., 0, 0] = dx / d
+    hf[..., 0, 1] = dy / d
+    hf[..., 1, 0] = -dy / d2
+    hf[..., 1, 1] = dx / d2
+    return zp, hv, hf
+
+
+def innovation(z: np.ndarray, zp: np.ndarray) -> np.ndarray:
+    """z - zp with the bearing wrapped (..., 2)."""
+    v = z - zp
+    v[..., 1] = wrap(v[..., 1])
+    return v
+
+
+def inverse_observe(pose: np.ndarray, z: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """New landmark mean (..., 2) and covariance (..., 2, 2) from a measurement (Bailey's add_feature).
+
+    ``pose`` (..., 3) broadcasts against ``z`` (..., 2); ``r`` is the 2x2 measurement covariance.
+    """
+    rng, b = z[..., 0], z[..., 1]
+    ang = pose[..., 2] + b
+    s, c = np.sin(ang), np.cos(ang)
+    mu = np.empty(np.broadcast(ang, rng).shape + (2,))
+    mu[..., 0] = pose[..., 0] + rng * c
+    mu[..., 1] = pose[..., 1] + rng * s
+    gz = np.empty(mu.shape[:-1] + (2, 2))
+    gz[..., 0, 0] = c
+    gz[..., 0, 1] = -rng * s
+    gz[..., 1, 0] = s
+    gz[..., 1, 1] = rng * c
+    cov = gz @ r @ np.swapaxes(gz, -1, -2)
+    return mu, cov
+
+
+# --- small 2x2 / 3x3 helpers ----------------------------------------------------------------
+
+
+def inv2(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse and determinant of a stack of 2x2 matrices (..., 2, 2), in closed form."""
+    det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    inv = np.empty_like(a)
+    inv[..., 0, 0] = a[..., 1, 1] / det
+    inv[..., 1, 1] = a[..., 0, 0] / det
+    inv[..., 0, 1] = -a[..., 0, 1] / det
+    inv[..., 1, 0] = -a[..., 1, 0] / det
+    return inv, det
+
+
+def mahalanobis2(v: np.ndarray, s_inv: np.ndarray) -> np.ndarray:
+    """vᵀ S⁻¹ v for stacks v (..., 2) and S⁻¹ (..., 2, 2)."""
+    return np.einsum("...i,...ij,...j->...", v, s_inv, v)
+
+
+def gauss_logpdf2(v: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Log-density of N(0, S) at v for stacks of 2-vectors (paper eq. 31, in log space)."""
+    s_inv, det = inv2(s)
+    return -0.5 * mahalanobis2(v, s_inv) - np.log(2.0 * np.pi) - 0.5 * np.log(det)
+
+
+# --- unicycle model (v, omega), for wheeled robots such as the MRCLAM ones -------------------
+
+
+def unicycle_predict(
+    pose: np.ndarray, v: np.ndarray | float, w: np.ndarray | float, dt: float
+) -> np.ndarray:
+    """Move poses (..., 3) by speed ``v`` and turn rate ``w`` for ``dt`` (Euler step)."""
+    x, y, phi = pose[..., 0], pose[..., 1], pose[..., 2]
+    vdt = v * dt
+    out = np.empty(np.broadcast(x, np.asarray(vdt), np.asarray(w)).shape + (3,))
+    out[..., 0] = x + vdt * np.cos(phi)
+    out[..., 1] = y + vdt * np.sin(phi)
+    out[..., 2] = wrap(phi + w * dt)
+    return out
+
+
+def unicycle_jacobians(pose: np.ndarray, v: float, w: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of ``unicycle_predict`` w.r.t. pose (..., 3, 3) and control (..., 3, 2)."""
+    phi = pose[..., 2]
+    s, c = np.sin(phi), np.cos(phi)
+    shape = phi.shape
+    gv = np.zeros(shape + (3, 3))
+    gv[..., 0, 0] = gv[..., 1, 1] = gv[..., 2, 2] = 1.0
+    gv[..., 0, 2] = -v * dt * s
+    gv[..., 1, 2] = v * dt * c
+    gu = np.zeros(shape + (3, 2))
+    gu[..., 0, 0] = dt * c
+    gu[..., 1, 0] = dt * s
+    gu[..., 2, 1] = dt
+    return gv, gu
+
+
+class MotionModel:
+    """A motion model chosen by name: ``bicycle`` (V, steer; Bailey) or ``unicycle`` (v, omega).
+
+    ``predict(pose, u0, u1, dt)`` and ``jacobians(pose, u0, u1, dt)`` share one signature so the
+    samplers never need to know which model they drive.
+    """
+
+    def __init__(self, name: str, wheelbase: float = 4.0) -> None:
+        if name not in ("bicycle", "unicycle"):
+            raise ValueError(f"unknown motion model {name!r}: use 'bicycle' or 'unicycle'")
+        self.name = name
+        self.wheelbase = float(wheelbase)
+
+    def predict(self, pose: np.ndarray, u0, u1, dt: float) -> np.ndarray:
+        if self.name == "bicycle":
+            return bicycle_predict(pose, u0, u1, self.wheelbase, dt)
+        return unicycle_predict(pose, u0, u1, dt)
+
+    def jacobians(self, pose: np.ndarray, u0: float, u1: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if self.name == "bicycle":
+            return bicycle_jacobians(pose, u0, u1, self.wheelbase, dt)
+        return unicycle_jacobians(pose, u0, u1, dt)

@@ -1,0 +1,64 @@
+"""Worlds: landmark positions and the waypoints the vehicle follows.
+
+Reads Bailey's MATLAB ``.mat`` maps (variables ``lm`` and ``wp``, 2xN) and JSON files with
+``landmarks`` and ``waypoints`` as lists of [x, y]; ``default`` is the project's own world.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class World:
+    """Landmarks (N, 2) with integer ids (N,), and waypoints (W, 2)."""
+
+    name: str
+    landmarks: np.ndarray
+    waypoints: np.ndarray
+    landmark_ids: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.landmarks.ndim != 2 or self.landmarks.shape[1] != 2:
+            raise ValueError(f"world {self.name!r}: landmarks must be N x 2, got {self.landmarks.shape}")
+        if self.waypoints.ndim != 2 or self.waypoints.shape[1] != 2:
+            raise ValueError(f"world {self.name!r}: waypoints must be W x 2, got {self.waypoints.shape}")
+        if len(self.landmark_ids) != len(self.landmarks):
+            raise ValueError(f"world {self.name!r}: one id per landmark needed")
+        if not (np.isfinite(self.landmarks).all() and np.isfinite(self.waypoints).all()):
+            raise ValueError(f"world {self.name!r}: coordinates must be finite")
+
+
+def _from_arrays(name: str, lm, wp) -> World:
+    lm = np.asarray(lm, dtype=np.float64).reshape(-1, 2) if len(lm) else np.zeros((0, 2))
+    wp = np.asarray(wp, dtype=np.float64).reshape(-1, 2) if len(wp) else np.zeros((0, 2))
+    return World(name, lm, wp, np.arange(len(lm), dtype=np.int64))
+
+
+def load_world(source: str) -> World:
+    """``default``, a Bailey ``.mat`` file, or a JSON file with ``landmarks`` and ``waypoints``."""
+    if source == "default":
+        text = (resources.files("swarmslam.common.worlds") / "default.json").read_text()
+        d = json.loads(text)
+        return _from_arrays("default", d["landmarks"], d["waypoints"])
+    path = Path(source)
+    if not path.exists():
+        raise FileNotFoundError(f"world file {source!r} not found: give a .mat or .json path, or 'default'")
+    if path.suffix == ".mat":
+        from scipy.io import loadmat
+
+        m = loadmat(path)
+        if "lm" not in m or "wp" not in m:
+            raise ValueError(f"{source}: a Bailey map needs variables 'lm' and 'wp' (2 x N)")
+        return _from_arrays(path.stem, np.asarray(m["lm"]).T, np.asarray(m["wp"]).T)
+    if path.suffix == ".json":
+        d = json.loads(path.read_text())
+        if "landmarks" not in d or "waypoints" not in d:
+            raise ValueError(f"{source}: a JSON world needs 'landmarks' and 'waypoints' lists of [x, y]")
+        return _from_arrays(path.stem, d["landmarks"], d["waypoints"])
+    raise ValueError(f"{source}: unknown world format {path.suffix!r}: use .mat or .json")

@@ -1,0 +1,1 @@
+"""Rerun monitor: logs a run to the Rerun viewer or an .rrd file."""

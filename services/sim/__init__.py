@@ -1,0 +1,1 @@
+"""Vehicle and sensor simulator: Bailey's FastSLAM simulator, ported."""

@@ -1,0 +1,151 @@
+"""Simulator step: steer the true vehicle along the waypoints, emit noisy controls and scans.
+
+A port of Tim Bailey's ``compute_steering``, ``vehicle_model``, ``get_observations`` and noise
+functions. The vehicle is steered from its true pose with noise-free controls; noise goes only
+into what the filter sees. Pure: no I/O, no wall clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from swarmslam.common.config import Scenario
+from swarmslam.common.rng import SIM_CONTROL, SIM_SCAN, step_rng
+from swarmslam.common.world import World
+
+Output = tuple[str, dict[str, Any]]
+
+
+def _pi_to_pi(a: float) -> float:
+    a = math.fmod(a, 2 * math.pi)
+    if a < 0:
+        a += 2 * math.pi
+    return a - 2 * math.pi if a > math.pi else a
+
+
+def compute_steering(
+    x: tuple[float, float, float], wp: np.ndarray, iwp: int, min_d: float, g: float, rate_g: float, max_g: float, dt: float
+) -> tuple[float, int]:
+    """New steer angle and waypoint index (-1 once the last waypoint is reached), as Bailey's."""
+    cx, cy = wp[iwp]
+    if (cx - x[0]) ** 2 + (cy - x[1]) ** 2 < min_d**2:
+        iwp += 1
+        if iwp >= len(wp):
+            return g, -1
+        cx, cy = wp[iwp]
+    dg = _pi_to_pi(math.atan2(cy - x[1], cx - x[0]) - x[2] - g)
+    max_delta = rate_g * dt
+    if abs(dg) > max_delta:
+        dg = math.copysign(max_delta, dg)
+    g += dg
+    if abs(g) > max_g:
+        g = math.copysign(max_g, g)
+    return g, iwp
+
+
+def visible(pose: np.ndarray, lm: np.ndarray, max_range: float, fov_deg: float) -> np.ndarray:
+    """Indices of landmarks in the forward field of view within range (Bailey's test at 180°)."""
+    dx = lm[:, 0] - pose[0]
+    dy = lm[:, 1] - pose[1]
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    ok = (np.abs(dx) < max_range) & (np.abs(dy) < max_range) & (dx * dx + dy * dy < max_range**2)
+    if fov_deg >= 360.0:
+        return np.flatnonzero(ok)
+    if fov_deg == 180.0:
+        ok &= dx * c + dy * s > 0
+    else:
+        rel = np.arctan2(dy, dx) - pose[2]
+        rel = np.mod(rel + np.pi, 2 * np.pi) - np.pi
+        ok &= np.abs(rel) < np.deg2rad(fov_deg) / 2
+    return np.flatnonzero(ok)
+
+
+@dataclass
+class SimState:
+    """Everything the simulator carries from one control step to the next."""
+
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    steer: float = 0.0
+    iwp: int = 0
+    loops_left: int = 2
+    step: int = 0
+    scans: int = 0
+    done: bool = False
+
+
+class Simulator:
+    """Deterministic simulator: ``step()`` advances one control period and returns its messages."""
+
+    def __init__(self, world: World, scenario: Scenario, seed: int) -> None:
+        if len(world.waypoints) == 0:
+            raise ValueError(f"world {world.name!r} has no waypoints: the simulator needs a path to follow")
+        self.world = world
+        self.sc = scenario
+        self.seed = int(seed)
+        self.state = SimState(loops_left=scenario.loops)
+        self.sq = np.sqrt(np.diag(scenario.q_true()))
+        self.sr = np.sqrt(np.diag(scenario.r_true()))
+
+    def world_message(self) -> dict[str, Any]:
+        w, sc = self.world, self.sc
+        return {
+            "name": w.name,
+            "landmarks": w.landmarks,
+            "ids": w.landmark_ids,
+            "waypoints": w.waypoints,
+            "start_pose": np.zeros(3),
+            "motion_model": sc.motion_model,
+            "wheelbase": float(sc.wheelbase),
+            "r_true": sc.r_true(),
+        }
+
+    def step(self) -> list[Output]:
+        """One control step: move the true vehicle, then emit truth, control and maybe a scan."""
+        st, sc = self.state, self.sc
+        if st.done:
+            raise RuntimeError("simulator already finished")
+        g, iwp = compute_steering(
+            st.pose, self.world.waypoints, st.iwp, sc.at_waypoint, st.steer,
+            math.radians(sc.steer_rate_deg), math.radians(sc.max_steer_deg), sc.dt,
+        )
+        if iwp == -1 and st.loops_left > 1:
+            iwp, st.loops_left = 0, st.loops_left - 1
+        x, y, phi = st.pose
+        vdt = sc.speed * sc.dt
+        st.pose = (x + vdt * math.cos(g + phi), y + vdt * math.sin(g + phi), _pi_to_pi(phi + vdt * math.sin(g) / sc.wheelbase))
+        st.steer, st.iwp = g, iwp
+        st.step += 1
+        st.done = iwp == -1
+        t = st.step * sc.dt
+        noise = step_rng(self.seed, SIM_CONTROL, st.step).standard_normal(2) * self.sq
+        scan_now = st.step % sc.scan_every == 0
+        pose = np.array(st.pose)
+        out: list[Output] = [
+            ("truth", {"step": st.step, "t": t, "pose": pose}),
+            ("control", {
+                "step": st.step, "t": t, "dt": sc.dt, "u": np.array([sc.speed, g]) + noise,
+                "scan_follows": scan_now, "last": st.done,
+            }),
+        ]
+        if scan_now:
+            out.append(("scan", self._scan(pose, t)))
+        return out
+
+    def _scan(self, pose: np.ndarray, t: float) -> dict[str, Any]:
+        st, sc, w = self.state, self.sc, self.world
+        idx = visible(pose, w.landmarks, sc.max_range, sc.fov_deg)
+        lm = w.landmarks[idx]
+        dx, dy = lm[:, 0] - pose[0], lm[:, 1] - pose[1]
+        n = len(idx)
+        rng = step_rng(self.seed, SIM_SCAN, st.step)
+        z = np.empty((n, 2))
+        z[:, 0] = np.sqrt(dx * dx + dy * dy) + rng.standard_normal(n) * self.sr[0]
+        b = np.arctan2(dy, dx) - pose[2] + rng.standard_normal(n) * self.sr[1]
+        z[:, 1] = np.mod(b + np.pi, 2 * np.pi) - np.pi
+        msg = {"scan": st.scans, "step": st.step, "t": t, "ids": w.landmark_ids[idx].astype(np.int64), "z": z}
+        st.scans += 1
+        return msg
