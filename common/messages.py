@@ -40,10 +40,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "control": {"step": I, "t": F, "dt": F, "u": A("f8", 2), "scan_follows": B, "last": B},
     "truth": {"step": I, "t": F, "pose": A("f8", 3)},
     "scan": {"scan": I, "step": I, "t": F, "ids": A("i8", "n"), "z": A("f8", "n", 2)},
+    "end": {"step": I, "scans": I, "t": F},
     # mapper -> pose filter
     "map_prior": {
         "scan": I,
         "step": I,
+        "t": F,
         "ids": A("i8", "K"),
         "mean": A("f8", "M", "K", 2),
         "cov": A("f8", "M", "K", 2, 2),
@@ -61,7 +63,16 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "neff": F,
         "stats": D,
     },
-    "pose": {"step": I, "t": F, "mean": A("f8", 3), "cov": A("f8", 3, 3), "best": A("f8", 3), "neff": F},
+    "pose": {
+        "step": I,
+        "t": F,
+        "mean": A("f8", 3),
+        "cov": A("f8", 3, 3),
+        "best": A("f8", 3),
+        "neff": F,
+        "scans": I,
+        "last": B,
+    },
     # mapper -> evaluator
     "map": {
         "scan": I,
@@ -81,8 +92,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "pos_err": F,
         "head_err_deg": F,
         "best_pos_err": F,
-        "nees": F,
-        "map_rmse": F,
+        "nees?": F,
+        "map_rmse?": F,
         "landmarks": I,
     },
     "summary": {"summary": D},
@@ -92,7 +103,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 
 # Topics whose bytes must be reproduced by replay (simulator inputs are copied, not recomputed).
 OUTPUT_TOPICS = ("map_prior", "particles", "pose", "map", "metrics", "summary")
-INPUT_TOPICS = ("world", "control", "truth", "scan")
+INPUT_TOPICS = ("world", "control", "truth", "scan", "end")
 MAX_SIZE = 10_000_000  # no array dimension may claim more than this
 
 

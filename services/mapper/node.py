@@ -1,0 +1,112 @@
+"""Mapper node: publishes the map prior for each scan, then updates the maps with the particles.
+
+Scan k: once the maps hold scan k-1's update, publish ``map_prior`` k (every particle's EKFs of
+the landmarks scan k re-observes, and the current R); when ``particles`` k arrives, update those
+EKFs from each particle's pose, add new landmarks, adapt R, reorder by the ancestors, and publish
+``map`` k (DESIGN.md §2, steps 2 and 4).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from swarmslam.common.config import RunConfig
+from swarmslam.common.node import Output
+from swarmslam.services.mapper.adapt_r import make_adapter
+from swarmslam.services.mapper.step import LandmarkMaps
+
+
+class InputError(ValueError):
+    """An input that is well formed but inconsistent with the run."""
+
+
+class MapperNode:
+    name = "mapper"
+    inputs = ("world", "scan", "particles", "end")
+    outputs = ("map_prior", "map")
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.cfg = cfg
+        self.maps: LandmarkMaps | None = None
+        self.adapter = make_adapter(cfg.filter.adapt_r, cfg.scenario.r_filter(), cfg.filter)
+        self.scans: dict[int, dict[str, Any]] = {}
+        self.particles: dict[int, dict[str, Any]] = {}
+        self.k = 0
+        self.prior_sent = False
+        self.total_scans: int | None = None
+
+    @property
+    def finished(self) -> bool:
+        return self.total_scans is not None and self.k >= self.total_scans
+
+    def handle(self, topic: str, msg: dict[str, Any]) -> list[Output]:
+        if topic == "world":
+            if self.maps is None:
+                self.maps = LandmarkMaps(self.cfg.filter.particles)
+                if self.cfg.filter.known_map:
+                    self.maps.add_known(msg["ids"], msg["landmarks"])
+        elif topic == "scan":
+            if msg["scan"] < self.k:
+                raise InputError(f"scan {msg['scan']} already processed")
+            self.scans[msg["scan"]] = msg
+        elif topic == "particles":
+            m = msg["poses"].shape[0]
+            if m != self.cfg.filter.particles:
+                raise InputError(f"particles message has {m} particles, this mapper runs {self.cfg.filter.particles}")
+            self.particles[msg["scan"]] = msg
+        elif topic == "end":
+            self.total_scans = msg["scans"]
+        return self._advance()
+
+    def _advance(self) -> list[Output]:
+        out: list[Output] = []
+        maps = self.maps
+        if maps is None:
+            return out
+        while True:
+            scan = self.scans.get(self.k)
+            if scan is None:
+                break
+            if not self.prior_sent:
+                known, _ = maps.split(scan["ids"])
+                ids = scan["ids"][known]
+                mean, cov = maps.gather(ids)
+                out.append(("map_prior", {
+                    "scan": self.k, "step": scan["step"], "t": scan["t"],
+                    "ids": ids, "mean": mean, "cov": cov, "r": self.adapter.r.copy(),
+                }))
+                self.prior_sent = True
+            p = self.particles.pop(self.k, None)
+            if p is None:
+                break
+            out.append(("map", self._update(self.scans.pop(self.k), p)))
+            self.k += 1
+            self.prior_sent = False
+        return out
+
+    def _update(self, scan: dict[str, Any], p: dict[str, Any]) -> dict[str, Any]:
+        maps = self.maps
+        assert maps is not None
+        if p["step"] != scan["step"]:
+            raise InputError(f"particles {p['scan']} are for step {p['step']}, scan is at {scan['step']}")
+        r = self.adapter.r.copy()
+        known, new = maps.split(scan["ids"])
+        w = np.exp(p["logw"])
+        stats: dict[str, Any] = {"reobserved": int(len(known)), "new": int(len(new)), "landmarks": maps.size}
+        if len(known):
+            upd = maps.update(scan["ids"][known], p["poses"], scan["z"][known], r)
+            _, astats = self.adapter.update(upd, w)
+            stats.update(astats)
+        if len(new):
+            maps.add_observed(scan["ids"][new], p["poses"], scan["z"][new], r)
+        stats["landmarks"] = maps.size
+        ids = scan["ids"]
+        mean, cov = maps.estimate(ids, w) if len(ids) else (np.zeros((0, 2)), np.zeros((0, 2, 2)))
+        if p["resampled"]:
+            maps.reorder(p["ancestors"])
+        return {
+            "scan": scan["scan"], "step": scan["step"], "t": scan["t"], "ids": ids,
+            "mean": mean, "cov": cov, "r": self.adapter.r.copy(), "stats": stats,
+        }

@@ -1,0 +1,66 @@
+"""Scan likelihood and fitness of poses given each particle's landmark EKFs (paper eqs. 27, 31).
+
+``ScanObservation`` bundles what one scan brings to the pose filter: the measurements of the
+re-observed landmarks and, from the mapper's map prior, every particle's EKF of each of them.
+Poses may carry extra leading axes (e.g. candidate poses of a swarm): shape (..., M, 3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarmslam.common.models import inv2, innovation, mahalanobis2, observe_jacobians
+
+
+@dataclass(frozen=True)
+class ScanObservation:
+    """z (K, 2) measured; mean (M, K, 2) and cov (M, K, 2, 2) per particle; r (2, 2)."""
+
+    z: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    r: np.ndarray
+
+    @property
+    def k(self) -> int:
+        return int(self.z.shape[0])
+
+
+def innovations(poses: np.ndarray, obs: ScanObservation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Innovation v (..., M, K, 2), its covariance Z (eq. 18), pose Jacobian Hv and landmark Jacobian Hf."""
+    zp, hv, hf = observe_jacobians(poses[..., None, :], obs.mean)
+    s = hf @ obs.cov @ np.swapaxes(hf, -1, -2) + obs.r
+    v = innovation(np.broadcast_to(obs.z, zp.shape).copy(), zp)
+    return v, s, hv, hf
+
+
+def scan_fitness(poses: np.ndarray, obs: ScanObservation) -> np.ndarray:
+    """Sum over re-observed landmarks of the Mahalanobis innovation (eq. 27), shape (..., M)."""
+    v, s, _, _ = innovations(poses, obs)
+    s_inv, _ = inv2(s)
+    return mahalanobis2(v, s_inv).sum(axis=-1)
+
+
+def scan_loglik(poses: np.ndarray, obs: ScanObservation) -> np.ndarray:
+    """Log-likelihood of the scan at each pose (eq. 31, summed over landmarks), shape (..., M)."""
+    v, s, _, _ = innovations(poses, obs)
+    s_inv, det = inv2(s)
+    return (-0.5 * mahalanobis2(v, s_inv) - np.log(2.0 * np.pi) - 0.5 * np.log(det)).sum(axis=-1)
+
+
+def gauss_logpdf3(d: np.ndarray, cov: np.ndarray, jitter: float = 1e-12) -> np.ndarray:
+    """Log-density of N(0, cov) at d for stacks d (..., 3), cov (..., 3, 3); heading already wrapped."""
+    c = cov + jitter * np.eye(3)
+    chol = np.linalg.cholesky(c)
+    y = np.linalg.solve(chol, d[..., None])[..., 0]
+    logdet = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
+    return -0.5 * np.sum(y * y, axis=-1) - 1.5 * np.log(2.0 * np.pi) - 0.5 * logdet
+
+
+def sample_gauss3(mean: np.ndarray, cov: np.ndarray, rng: np.random.Generator, jitter: float = 1e-12) -> np.ndarray:
+    """One draw per particle from N(mean (M, 3), cov (M, 3, 3))."""
+    chol = np.linalg.cholesky(cov + jitter * np.eye(3))
+    e = rng.standard_normal(mean.shape)
+    return mean + (chol @ e[..., None])[..., 0]

@@ -1,0 +1,122 @@
+"""Pose filter math: prediction, sampling at scans, weighting and resampling. No I/O.
+
+The pose filter owns the particles' poses and log-weights; the landmark EKFs live in the
+mapper and reach it as a map prior each scan (DESIGN.md §2). Arrays are a struct of arrays:
+poses (M, 3), log-weights (M,), accumulated motion covariance (M, 3, 3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from swarmslam.common.config import FilterConfig, Scenario
+from swarmslam.common.models import MotionModel, wrap
+from swarmslam.common.rng import POSE_PREDICT, POSE_RESAMPLE, POSE_SCAN, step_rng
+from swarmslam.services.pose_filter import weights as W
+from swarmslam.services.pose_filter.likelihood import ScanObservation, sample_gauss3
+from swarmslam.services.pose_filter.resampling import RESAMPLERS
+from swarmslam.services.pose_filter.samplers import get_sampler, needs_motion_covariance
+
+
+@dataclass
+class ScanResult:
+    """What one scan did: poses and log-weights before resampling, ancestors, statistics."""
+
+    poses: np.ndarray
+    logw: np.ndarray
+    ancestors: np.ndarray
+    resampled: bool
+    neff: float
+    stats: dict[str, Any]
+
+
+class PoseFilter:
+    """Particles over the vehicle pose, advanced by controls and corrected by scans."""
+
+    def __init__(self, fcfg: FilterConfig, scenario: Scenario, seed: int, start_pose: np.ndarray, motion: MotionModel):
+        m = fcfg.particles
+        self.cfg = fcfg
+        self.seed = int(seed)
+        self.motion = motion
+        self.q = scenario.q_filter()
+        self.q_chol = np.linalg.cholesky(self.q)
+        self.poses = np.tile(np.asarray(start_pose, dtype=np.float64), (m, 1))
+        self.logw = np.full(m, -np.log(m))
+        self.pv = np.zeros((m, 3, 3))
+        self.with_cov = needs_motion_covariance(fcfg)
+        self.sampler = get_sampler(fcfg.sampler)
+        self.resampler = RESAMPLERS["systematic"]
+        self.scans = 0
+        self._interval_rng: np.random.Generator | None = None
+
+    # -- control step -------------------------------------------------------------------------
+    def predict(self, u: np.ndarray, dt: float) -> None:
+        """Advance every particle by control ``u`` over ``dt``.
+
+        FastSLAM 1.0 and the paper's PSO draw each particle's own control noise (Bailey's
+        SWITCH_PREDICT_NOISE = 1); Gaussian-proposal samplers move the mean noise-free and
+        accumulate the motion covariance Pv = Gv Pv Gvᵀ + Gu Q Guᵀ instead.
+        """
+        if self.with_cov:
+            gv, gu = self.motion.jacobians(self.poses, u[0], u[1], dt)
+            self.pv = gv @ self.pv @ np.swapaxes(gv, -1, -2) + gu @ self.q @ np.swapaxes(gu, -1, -2)
+            self.poses = self.motion.predict(self.poses, u[0], u[1], dt)
+            return
+        if self._interval_rng is None:  # one generator per interval between scans, seeded by its index
+            self._interval_rng = step_rng(self.seed, POSE_PREDICT, self.scans)
+        noisy = u + self._interval_rng.standard_normal((len(self.poses), 2)) @ self.q_chol.T
+        self.poses = self.motion.predict(self.poses, noisy[:, 0], noisy[:, 1], dt)
+
+    # -- scan ---------------------------------------------------------------------------------
+    def update(self, obs: ScanObservation, n_new: int) -> ScanResult:
+        """Sample and weight the particles with the scan, then resample when Neff < fraction·M."""
+        m = len(self.poses)
+        rng = step_rng(self.seed, POSE_SCAN, self.scans)
+        neff_before = W.neff(self.logw)
+        stats: dict[str, Any] = {"reobserved": obs.k, "new": n_new}
+        if obs.k > 0:
+            res = self.sampler(self.poses, self.pv, obs, self.cfg, rng)
+            self.poses, self.pv = res.poses, res.pv
+            self.logw = W.normalise(self.logw + res.dlogw)
+            stats.update(res.stats)
+        elif self.with_cov and n_new > 0:  # only new landmarks: draw from the motion prior (Bailey)
+            self.poses = sample_gauss3(self.poses, self.pv, rng)
+            self.poses[:, 2] = wrap(self.poses[:, 2])
+            self.pv = np.zeros_like(self.pv)
+        neff = W.neff(self.logw)
+        stats["neff_before"] = neff_before
+        stats["neff_after"] = neff
+        poses, logw = self.poses.copy(), self.logw.copy()
+        resampled = obs.k > 0 and neff < self.cfg.resample_fraction * m
+        if resampled:
+            anc = self.resampler(W.weights(self.logw), step_rng(self.seed, POSE_RESAMPLE, self.scans))
+            self.poses = self.poses[anc]
+            self.pv = self.pv[anc]
+            self.logw = np.full(m, -np.log(m))
+        else:
+            anc = np.arange(m, dtype=np.int64)
+        self.scans += 1
+        self._interval_rng = None
+        return ScanResult(poses, logw, anc, bool(resampled), neff, stats)
+
+    # -- estimate -----------------------------------------------------------------------------
+    def estimate(self, poses: np.ndarray | None = None, logw: np.ndarray | None = None) -> dict[str, Any]:
+        """Weighted mean (circular mean for heading), covariance, best particle and Neff."""
+        poses = self.poses if poses is None else poses
+        logw = self.logw if logw is None else logw
+        return pose_estimate(poses, logw)
+
+
+def pose_estimate(poses: np.ndarray, logw: np.ndarray) -> dict[str, Any]:
+    """Weighted particle mean and covariance (heading deviations wrapped about the circular mean)."""
+    w = np.exp(logw)
+    mean = np.empty(3)
+    mean[:2] = w @ poses[:, :2]
+    mean[2] = np.arctan2(w @ np.sin(poses[:, 2]), w @ np.cos(poses[:, 2]))
+    d = poses - mean
+    d[:, 2] = wrap(d[:, 2])
+    cov = (d * w[:, None]).T @ d
+    return {"mean": mean, "cov": 0.5 * (cov + cov.T), "best": poses[int(np.argmax(logw))].copy(), "neff": W.neff(logw)}
