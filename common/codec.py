@@ -76,7 +76,6 @@ def unpack(data: bytes) -> Any:
             ext_hook=_ext_hook,
             raw=False,
             strict_map_key=True,
-            max_buffer_size=max(n, 1),
             max_str_len=n,
             max_bin_len=n,
             max_array_len=n,

@@ -1,0 +1,117 @@
+"""``swarmslam run``: the whole pipeline, each service its own process, over Zenoh on loopback."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from swarmslam.services.cli.options import add_run_options, config_from_args, rate_type
+
+TABLE = [
+    ("rmse_position_m", "RMS position error", "m"),
+    ("rmse_heading_deg", "RMS heading error", "deg"),
+    ("final_position_error_m", "final position error", "m"),
+    ("map_rmse_m", "map RMS error", "m"),
+    ("nees_pose_mean", "pose NEES (mean)", ""),
+    ("scans", "scans", ""),
+    ("steps", "control steps", ""),
+    ("wall_s", "wall time", "s"),
+    ("realtime_factor", "real-time factor", "x"),
+    ("messages_lost", "messages lost", ""),
+    ("messages_rejected", "messages rejected", ""),
+]
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run the whole pipeline (simulator, pose filter, mapper, evaluator, recorder) as separate processes",
+        description="Run the whole pipeline, each service its own OS process over Zenoh on loopback; print the "
+        "summary, write summary.json and the MCAP recording into --out. Exits non-zero if a service failed "
+        "or a message was lost.",
+    )
+    add_run_options(p)
+    p.add_argument("--rate", type=rate_type, default=0.0, metavar="max|FACTOR",
+                   help="'max' (default): as fast as the services allow, without loss; FACTOR: sim time at FACTOR x real time")
+    p.add_argument("--out", metavar="DIR", help="folder for run.mcap, summary.json, config.json and service logs "
+                   "(default recordings/<run id>)")
+    p.add_argument("--viewer", action="store_true", help="also start the Rerun monitor and spawn the viewer")
+    p.add_argument("--save-rrd", metavar="FILE", help="also start the Rerun monitor and save an .rrd file")
+    p.add_argument("--timeout", type=float, metavar="S", help="stop the run after S seconds of wall time")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def default_run_id(cfg) -> str:
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    return f"{cfg.filter.variant}-m{cfg.filter.particles}-s{cfg.seed}-{stamp}"
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    print(f"\nswarmslam run {s.get('run_id')}: {s.get('variant')} with {s.get('particles')} particles, "
+          f"seed {s.get('seed')}, scenario {s.get('scenario')}, world {s.get('world')}")
+    for k, label, unit in TABLE:
+        v = s.get(k)
+        text = "n/a" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
+        print(f"  {label:24s} {text:>12s} {unit}")
+    if s.get("r_final_sigma"):
+        print(f"  {'R final (sigma r, b)':24s} {s['r_final_sigma'][0]:.3f} m, {s['r_final_sigma'][1]:.3f} deg")
+    if s.get("failure"):
+        print(f"  FAILED: {s['failure']}")
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from tqdm import tqdm
+
+    from swarmslam.services.launcher import Launcher, finish_summary
+
+    cfg = config_from_args(args)
+    if not args.run_id:
+        cfg = dataclasses.replace(cfg, run_id=default_run_id(cfg))
+    out = Path(args.out) if args.out else Path("recordings") / cfg.run_id
+    launcher = Launcher(cfg, out)
+    recording = out / "run.mcap"
+    bar = None if args.quiet else tqdm(desc="scans", unit="scan", dynamic_ncols=True)
+
+    def progress(statuses: dict[str, Any]) -> None:
+        if bar is not None and "evaluator" in statuses:
+            k = statuses["evaluator"]["scan"] + 1
+            if k > bar.n:
+                bar.update(k - bar.n)
+
+    try:
+        t0 = time.monotonic()
+        launcher.start("recorder", ["record", "--file", str(recording)])
+        launcher.start("evaluator", ["evaluator"])
+        launcher.start("mapper", ["mapper"])
+        launcher.start("pose_filter", ["pose-filter"])
+        expect = "pose_filter,mapper,evaluator,recorder"
+        if args.viewer or args.save_rrd:
+            mon = ["monitor"] + (["--viewer"] if args.viewer else []) + (["--save", args.save_rrd] if args.save_rrd else [])
+            launcher.start("monitor", mon)
+        rate = "max" if args.rate == 0 else str(args.rate)
+        launcher.start("sim", ["sim", "--rate", rate, "--expect", expect])
+        res = launcher.supervise(progress, timeout=args.timeout)
+        wall = time.monotonic() - t0
+    finally:
+        if bar is not None:
+            bar.close()
+        launcher.close()
+    res.recording = recording
+    s = finish_summary(res, launcher, wall)
+    (out / "summary.json").write_text(json.dumps(s, indent=1, sort_keys=True))
+    print_summary(s)
+    print(f"  recording: {recording}\n  summary:   {out / 'summary.json'}")
+    if res.code != 0:
+        print(f"run failed: {res.reason} (service logs in {out})")
+        return 1
+    if s["messages_lost"]:
+        print(f"run lost {s['messages_lost']} messages: {s['messages_lost_by_subscription']}")
+        return 1
+    return 0

@@ -1,0 +1,83 @@
+"""``swarmslam sim | pose-filter | mapper | evaluator | record``: start one service each.
+
+Every service takes the same run options (or ``--config FILE``), so services launched by hand in
+different terminals or on different hosts agree on the run; ``--connect``/``--listen`` join them.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from swarmslam.common.provenance import provenance
+from swarmslam.common.world import load_world
+from swarmslam.services.cli.busopts import add_bus_options, open_bus
+from swarmslam.services.cli.options import add_run_options, config_from_args, rate_type
+
+SERVICES = ["pose_filter", "mapper", "evaluator", "recorder"]
+
+
+def register(sub) -> None:
+    helps = {
+        "sim": "vehicle and sensor simulator: publishes world, controls, truth and scans",
+        "pose-filter": "PSO / FastSLAM pose filter: particles and pose estimates",
+        "mapper": "landmark EKF mapper with R adaptation: map priors and map estimates",
+        "evaluator": "errors against the truth: per-scan metrics and the run summary",
+        "record": "record every topic of the run to an MCAP file",
+    }
+    for name, text in helps.items():
+        p = sub.add_parser(name, help=text, description=f"Start the {text}.")
+        add_run_options(p)
+        add_bus_options(p)
+        if name == "sim":
+            p.add_argument("--rate", type=rate_type, default=0.0, metavar="max|FACTOR",
+                           help="'max' (default): as fast as the services allow; FACTOR: sim time at FACTOR x real time")
+            p.add_argument("--window", type=int, default=20, metavar="SCANS",
+                           help="at --rate max, run at most this many scans ahead of the evaluator (default 20)")
+            p.add_argument("--expect", default=",".join(SERVICES), metavar="LIST",
+                           help=f"comma-separated services to wait for before starting (default {','.join(SERVICES)})")
+            p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S", help="give up when they are not ready after S seconds")
+        if name == "record":
+            p.add_argument("--out", default="recordings", metavar="DIR", help="folder for <run>.mcap (default recordings/)")
+            p.add_argument("--file", metavar="FILE", help="exact output path (overrides --out)")
+            p.add_argument("--expect", default="sim,pose_filter,mapper,evaluator", metavar="LIST",
+                           help="services whose 'done' ends the recording (default sim,pose_filter,mapper,evaluator)")
+        p.set_defaults(func=lambda a, n=name: start(n, a))
+
+
+def start(name: str, args: argparse.Namespace) -> int:
+    from swarmslam.services import service
+
+    cfg = config_from_args(args)
+    if name == "sim":
+        from swarmslam.services.sim.node import SimNode
+
+        node = SimNode(cfg, load_world(cfg.world))
+        bus = open_bus(args, cfg.run_id, "sim")
+        try:
+            expect = [s for s in args.expect.split(",") if s]
+            return service.serve_sim(node, bus, expect, rate=args.rate, window=args.window, ready_timeout=args.ready_timeout)
+        finally:
+            bus.close()
+    if name == "record":
+        from swarmslam.services.recorder.service import serve_recorder
+
+        path = Path(args.file) if args.file else Path(args.out) / f"{cfg.run_id}.mcap"
+        bus = open_bus(args, cfg.run_id, "recorder")
+        try:
+            expect = [s for s in args.expect.split(",") if s]
+            return serve_recorder(bus, path, provenance(cfg.to_dict(), "swarmslam record"), expect)
+        finally:
+            bus.close()
+    if name == "pose-filter":
+        from swarmslam.services.pose_filter.node import PoseFilterNode as Node
+    elif name == "mapper":
+        from swarmslam.services.mapper.node import MapperNode as Node
+    else:
+        from swarmslam.services.evaluator.node import EvaluatorNode as Node
+    node = Node(cfg)
+    bus = open_bus(args, cfg.run_id, node.name)
+    try:
+        return service.serve_node(node, bus)
+    finally:
+        bus.close()

@@ -1,0 +1,211 @@
+"""Launch a run's services as separate OS processes over Zenoh on loopback and supervise them.
+
+The launcher hosts a Zenoh router on a free loopback port; every service connects to it (and,
+through gossip, directly to each other). It watches the services' liveliness tokens and exit
+codes: a service that dies or fails stops the run within a fraction of a second, the others are
+stopped cleanly (the recorder finishes its file), and the launcher names the culprit. At the end
+it accounts for every message (sent by each publisher against received by each subscriber)
+and writes ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from swarmslam.common import messages
+from swarmslam.common.bus import Bus
+from swarmslam.common.config import RunConfig
+
+log = logging.getLogger("swarmslam.launcher")
+
+CONSUMER_INPUTS = {
+    "pose_filter": ("world", "control", "scan", "map_prior"),
+    "mapper": ("world", "scan", "particles", "end"),
+    "evaluator": ("world", "truth", "pose", "map", "particles", "end"),
+}
+PUBLISHERS = {
+    "world": "sim", "control": "sim", "truth": "sim", "scan": "sim", "end": "sim",
+    "map_prior": "mapper", "map": "mapper", "particles": "pose_filter", "pose": "pose_filter",
+    "metrics": "evaluator", "summary": "evaluator",
+}
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class RunResult:
+    code: int
+    summary: dict[str, Any] = field(default_factory=dict)
+    failed: list[str] = field(default_factory=list)
+    reason: str = ""
+    recording: Path | None = None
+
+
+def account(statuses: dict[str, dict[str, Any]], source: str = "sim") -> tuple[int, int, dict[str, int]]:
+    """Messages lost and rejected over all subscriptions, from the services' final counters."""
+    sent: dict[str, int] = {}
+    for topic, svc in PUBLISHERS.items():
+        svc = source if svc == "sim" else svc
+        st = statuses.get(svc)
+        if st is not None:
+            sent[topic] = st["counters"]["sent"].get(topic, 0)
+    lost, rejected, per = 0, 0, {}
+    consumers = dict(CONSUMER_INPUTS)
+    if "recorder" in statuses:
+        consumers["recorder"] = tuple(t for t in sent)
+    for svc, inputs in consumers.items():
+        st = statuses.get(svc)
+        if st is None:
+            continue
+        c = st["counters"]
+        rejected += sum(c["rejected"].values())
+        for t in inputs:
+            missing = sent.get(t, 0) - c["received"].get(t, 0)
+            if missing > 0:
+                per[f"{svc}:{t}"] = missing
+                lost += missing
+    return lost, rejected, per
+
+
+class Launcher:
+    """Start services, watch them, stop them; one instance per run."""
+
+    def __init__(self, cfg: RunConfig, out_dir: Path, verbose: bool = False) -> None:
+        self.cfg = cfg
+        self.out = out_dir
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.config_file = self.out / "config.json"
+        self.config_file.write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True))
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.hub = Bus(cfg.run_id, "launcher", listen=[self.endpoint], mode="router")
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.alive: dict[str, bool] = {}
+        self.statuses: dict[str, dict[str, Any]] = {}
+        self.events: queue.Queue[tuple[str, str]] = queue.Queue()
+        self.summary: dict[str, Any] = {}
+        self.verbose = verbose
+        self.hub.watch_alive(self._on_alive)
+        self.hub.subscribe(["status/*", "summary"])
+        self.logs: dict[str, Path] = {}
+
+    def _on_alive(self, name: str, up: bool) -> None:
+        self.alive[name] = up
+        if not up:
+            self.events.put(("lost", name))
+
+    def start(self, name: str, argv: list[str]) -> None:
+        cmd = [sys.executable, "-m", "swarmslam.services.cli.main", *argv, "--connect", self.endpoint,
+               "--config", str(self.config_file), "--run", self.cfg.run_id]
+        logf = self.out / f"{name}.log"
+        self.logs[name] = logf
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        self.procs[name] = subprocess.Popen(cmd, stdout=open(logf, "wb"), stderr=subprocess.STDOUT, env=env)
+
+    def _drain_bus(self) -> None:
+        while True:
+            try:
+                topic, data = self.hub.inbox.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                msg = messages.decode("status" if topic.startswith("status/") else topic, data)
+            except messages.MessageError as exc:
+                log.warning("launcher: ignoring a bad message: %s", exc)
+                continue
+            if topic == "summary":
+                self.summary = msg["summary"]
+            else:
+                self.statuses[msg["service"]] = msg
+                if msg["state"] == "failed":
+                    self.events.put(("failed", msg["service"]))
+
+    def supervise(self, progress: Any = None, timeout: float | None = None) -> RunResult:
+        """Wait for every service to exit; stop all at the first failure."""
+        t0 = time.monotonic()
+        failed: list[str] = []
+        reason = ""
+        while True:
+            self._drain_bus()
+            if progress is not None:
+                progress(self.statuses)
+            while not self.events.empty():
+                kind, name = self.events.get()
+                st = self.statuses.get(name, {})
+                if kind == "lost" and st.get("state") in ("done", "stopped"):
+                    continue
+                if name not in failed and name in self.procs:
+                    failed.append(name)
+                    reason = reason or (f"{name} died (liveliness lost)" if kind == "lost" else f"{name} failed: {st.get('detail', '')}")
+            for name, p in self.procs.items():
+                rc = p.poll()
+                if rc is not None and rc != 0 and name not in failed:
+                    failed.append(name)
+                    reason = reason or f"{name} exited with code {rc}"
+            if failed:
+                log.error("run failed: %s; stopping the other services", reason)
+                self.stop_all(exclude=failed)
+                return RunResult(1, self.summary, failed, reason)
+            if all(p.poll() is not None for p in self.procs.values()):
+                self._drain_bus()
+                return RunResult(0, self.summary)
+            if timeout is not None and time.monotonic() - t0 > timeout:
+                self.stop_all()
+                return RunResult(1, self.summary, [], f"timed out after {timeout} s")
+            time.sleep(0.05)
+
+    def stop_all(self, exclude: list[str] | None = None, grace: float = 5.0) -> None:
+        """SIGTERM every running service (the recorder finishes its file), SIGKILL after ``grace``."""
+        for name, p in self.procs.items():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        for p in self.procs.values():
+            left = max(0.0, deadline - time.monotonic())
+            try:
+                p.wait(timeout=left)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def close(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        self.hub.close()
+
+
+def finish_summary(res: RunResult, launcher: Launcher, wall: float, source: str = "sim") -> dict[str, Any]:
+    """The evaluator's summary plus wall time, real-time factor and the message accounting."""
+    lost, rejected, per = account(launcher.statuses, source)
+    s = dict(res.summary)
+    sim_t = float(s.get("sim_time_s") or 0.0)
+    s.update({
+        "wall_s": wall,
+        "realtime_factor": sim_t / wall if wall > 0 else None,
+        "messages_lost": lost,
+        "messages_lost_by_subscription": per,
+        "messages_rejected": rejected,
+        "failed_services": res.failed,
+        "failure": res.reason,
+        "run_id": launcher.cfg.run_id,
+        "recording": str(res.recording) if res.recording else None,
+    })
+    return s
+
