@@ -9,14 +9,16 @@ metadata record named ``swarmslam``, with values JSON-encoded.
 from __future__ import annotations
 
 import json
+import struct
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from mcap.exceptions import McapError
+import zstandard
+from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -31,13 +33,23 @@ class NotMcapError(ValueError):
     """The file is not an MCAP recording."""
 
 
+class SalvageWarning(UserWarning):
+    """A recording was cut short or damaged; only its complete leading part was read."""
+
+
+# What a damaged MCAP can raise while being parsed: short reads (struct.error, EndOfFile, an
+# McapError), a chunk cut inside its compressed data (zstandard.ZstdError), garbage lengths or
+# strings (ValueError, UnicodeDecodeError), a message on a channel whose record was lost (KeyError).
+_DAMAGE_ERRORS = (McapError, EOFError, struct.error, ValueError, KeyError, zstandard.ZstdError)
+
+
 class RecordingWriter:
     """Append messages to an MCAP file, a channel per topic, flushing chunks periodically."""
 
     def __init__(self, path: str | Path, metadata: dict[str, Any], flush_interval: float = 0.1) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: IO[bytes] = open(self.path, "wb")
+        self._f: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed by finish()
         self._w = Writer(self._f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="swarmslam")
         self._w.add_metadata(METADATA_NAME, {k: json.dumps(v, sort_keys=True) for k, v in metadata.items()})
@@ -100,42 +112,62 @@ class Recording:
         return [m for m in self.messages if m.topic == topic]
 
 
-def read_recording(path: str | Path, warn: bool = True) -> Recording:
-    """Read every message linearly (works on a truncated file: stops at the last complete record).
+def read_recording(path: str | Path, topics: Iterable[str] | None = None, warn: bool = True) -> Recording:
+    """Read a recording linearly; a truncated or damaged file is read up to its last complete chunk.
 
-    Raises NotMcapError for a file that does not start with the MCAP magic.
+    ``topics`` keeps only those channels' messages (the rest are parsed and dropped, which saves
+    memory when only the inputs are needed). ``salvaged_bytes`` is where the last complete record
+    ends, ``complete`` is False when the read stopped before the footer; then a SalvageWarning
+    says how many messages and bytes were kept. Raises NotMcapError (a ValueError) for a file that
+    is not MCAP, including an empty one, and FileNotFoundError for a missing one.
     """
     path = Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise FileNotFoundError(f"{path}: no such recording")
     total = path.stat().st_size
+    keep = None if topics is None else frozenset(topics)
+    rec = Recording(path, {}, total_bytes=total)
     with open(path, "rb") as f:
         head = f.read(len(MAGIC))
+        if not head:
+            raise NotMcapError(f"{path} is empty (a recorder killed before its first flush leaves an empty file)")
         if head != MAGIC:
+            if MAGIC.startswith(head):
+                raise NotMcapError(f"{path} ends inside the MCAP magic bytes ({total} bytes): nothing to salvage")
             raise NotMcapError(f"{path} is not an MCAP file (it does not start with the MCAP magic bytes)")
         f.seek(0)
-        rec = Recording(path, {}, total_bytes=total)
-        channels: dict[int, str] = {}
         reader = StreamReader(f, skip_magic=False)
+        channels: dict[int, str] = {}
+        out = rec.messages
+        good = len(MAGIC)
+        seen = 0  # messages read, kept or not
+        reason = ""
         try:
             for r in reader.records:
-                if isinstance(r, Channel):
+                if isinstance(r, Message):
+                    topic = channels[r.channel_id]
+                    seen += 1
+                    if keep is None or topic in keep:
+                        out.append(RecordedMessage(topic, r.sequence, r.log_time, bytes(r.data)))
+                elif isinstance(r, Channel):
                     channels[r.id] = r.topic
-                elif isinstance(r, Message):
-                    rec.messages.append(RecordedMessage(channels[r.channel_id], r.sequence, r.log_time, bytes(r.data)))
                 elif isinstance(r, Metadata) and r.name == METADATA_NAME:
                     rec.metadata = {k: json.loads(v) for k, v in r.metadata.items()}
-        except (McapError, EOFError, ValueError, KeyError) as exc:
+                # A chunk's records are yielded after the whole chunk was read: the file position
+                # is then the end of the last complete record.
+                good = f.tell()
+        except _DAMAGE_ERRORS as exc:
             rec.complete = False
-            if warn:
-                warnings.warn(
-                    f"{path} is truncated or damaged ({type(exc).__name__}); salvaged {len(rec.messages)} messages "
-                    f"from its complete chunks",
-                    stacklevel=2,
-                )
-        else:
-            rec.complete = True
-        rec.salvaged_bytes = f.tell()
+            cut = isinstance(exc, EOFError | struct.error | EndOfFile)
+            reason = "it ends inside a record" if cut else f"{type(exc).__name__}: {exc}"
+        rec.salvaged_bytes = good if not rec.complete else total
+    if not rec.complete and warn:
+        warnings.warn(
+            f"{path} is truncated or damaged ({reason}); salvaged {seen} messages from the first "
+            f"{rec.salvaged_bytes} of {total} bytes (up to its last complete chunk)",
+            SalvageWarning,
+            stacklevel=2,
+        )
     return rec
 
 

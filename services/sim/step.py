@@ -18,6 +18,7 @@ from swarmslam.common.rng import SIM_CONTROL, SIM_SCAN, step_rng
 from swarmslam.common.world import World
 
 Output = tuple[str, dict[str, Any]]
+ORBIT_LIMIT_M = 2000.0  # driving this far without reaching the next waypoint means the path is unreachable
 
 
 def _pi_to_pi(a: float) -> float:
@@ -75,6 +76,7 @@ class SimState:
     step: int = 0
     scans: int = 0
     done: bool = False
+    since_waypoint: int = 0
 
 
 class Simulator:
@@ -114,6 +116,13 @@ class Simulator:
         )
         if iwp == -1 and st.loops_left > 1:
             iwp, st.loops_left = 0, st.loops_left - 1
+        st.since_waypoint = 0 if iwp != st.iwp else st.since_waypoint + 1
+        if st.since_waypoint * sc.dt * sc.speed > ORBIT_LIMIT_M:
+            raise ValueError(
+                f"the vehicle has driven {ORBIT_LIMIT_M:.0f} m without reaching waypoint {iwp} of world "
+                f"{self.world.name!r}: it is probably circling it (turning radius "
+                f"{sc.wheelbase / math.tan(math.radians(sc.max_steer_deg)):.1f} m); space the waypoints further apart"
+            )
         x, y, phi = st.pose
         vdt = sc.speed * sc.dt
         st.pose = (x + vdt * math.cos(g + phi), y + vdt * math.sin(g + phi), _pi_to_pi(phi + vdt * math.sin(g) / sc.wheelbase))

@@ -1,0 +1,101 @@
+"""Messages: exact round trips, and every kind of malformed input rejected with a reason."""
+
+from __future__ import annotations
+
+import struct
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from swarmslam.common import codec, messages
+from swarmslam.common.messages import MessageError
+from swarmslam.common.node import SequenceError, SequenceTracker
+
+
+def particles_msg(m: int = 4) -> dict:
+    rng = np.random.default_rng(0)
+    return {
+        "seq": 3, "scan": 3, "step": 24, "t": 0.6, "poses": rng.normal(size=(m, 3)), "logw": np.full(m, -np.log(m)),
+        "ancestors": np.arange(m, dtype=np.int64), "resampled": False, "neff": float(m), "stats": {"pso_iterations": 0},
+    }
+
+
+def test_round_trip_is_bit_exact():
+    msg = particles_msg()
+    msg["poses"][0, 0] = np.nextafter(1.0, 2.0)
+    msg["poses"][1, 1] = -0.0
+    msg["poses"][2, 2] = 5e-324
+    back = messages.decode("particles", messages.encode("particles", msg))
+    for k in ("poses", "logw", "ancestors"):
+        assert back[k].dtype == msg[k].dtype and back[k].tobytes() == msg[k].tobytes()
+    assert messages.encode("particles", back) == messages.encode("particles", msg)
+
+
+@pytest.mark.parametrize(
+    "mutate, reason",
+    [
+        (lambda m: m.pop("poses"), "missing field 'poses'"),
+        (lambda m: m.update(poses=np.zeros((4, 2))), "shape"),
+        (lambda m: m.update(logw=np.zeros(5)), "M=5"),
+        (lambda m: m.update(poses=np.full((4, 3), np.nan)), "NaN"),
+        (lambda m: m.update(poses=np.zeros((4, 3), dtype=np.float32)), "dtype"),
+        (lambda m: m.update(step="24"), "integer"),
+        (lambda m: m.update(t=float("inf")), "not finite"),
+        (lambda m: m.update(extra=1), "unexpected"),
+        (lambda m: m.update(seq=-1), "seq"),
+    ],
+)
+def test_malformed_messages_are_rejected_with_a_reason(mutate, reason):
+    msg = particles_msg()
+    mutate(msg)
+    with pytest.raises(MessageError) as exc:
+        messages.decode("particles", codec.pack(msg))
+    assert exc.value.topic == "particles" and reason in exc.value.reason
+
+
+def test_garbage_and_hostile_lengths_are_rejected():
+    for data in (b"", b"\xc1", b"\x92\x01", b"\xdd\xff\xff\xff\xff", b"\xc6\xff\xff\xff\xf0abc"):
+        with pytest.raises(MessageError):
+            messages.decode("scan", data)
+    # an array header claiming a huge shape with few bytes behind it
+    head = struct.pack("<BB2I", 0, 2, 2**31, 2**31)
+    data = msgpack.packb({"seq": 0, "z": msgpack.ExtType(codec.ARRAY_EXT, head + b"\0" * 16)})
+    with pytest.raises(MessageError, match="does not match"):
+        messages.decode("scan", data)
+    with pytest.raises(MessageError, match="unknown topic"):
+        messages.decode("nope", codec.pack({"seq": 0}))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=512))
+def test_random_bytes_never_crash_the_decoder(data):
+    for topic in ("control", "scan", "particles", "map_prior"):
+        try:
+            messages.decode(topic, data)
+        except MessageError:
+            pass
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 300))
+def test_truncated_messages_are_rejected(cut):
+    data = messages.encode("particles", particles_msg())
+    if cut >= len(data):
+        return
+    with pytest.raises(MessageError):
+        messages.decode("particles", data[:cut])
+
+
+def test_sequence_tracker_rejects_repeats_and_counts_gaps():
+    s = SequenceTracker()
+    s.check("scan", 0)
+    s.check("scan", 1)
+    with pytest.raises(SequenceError):
+        s.check("scan", 1)
+    with pytest.raises(SequenceError):
+        s.check("scan", 0)
+    s.check("scan", 5)
+    assert s.lost == {"scan": 3} and s.received == {"scan": 3}

@@ -1,0 +1,99 @@
+"""End to end: the offline engine, and the full multi-process pipeline over Zenoh on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+
+from swarmslam.common import codec
+from swarmslam.common.messages import OUTPUT_TOPICS
+from swarmslam.common.recording import read_recording
+from swarmslam.services.offline import run_offline
+from tests.conftest import short_config
+
+
+def outputs(cfg) -> dict[str, list[bytes]]:
+    out: dict[str, list[bytes]] = {}
+    run_offline(cfg, sink=lambda s, t, m: out.setdefault(t, []).append(codec.pack(m)))
+    return out
+
+
+def test_offline_run_is_deterministic_and_accurate(small_world):
+    cfg = short_config(small_world, "fastslam1", particles=10, seed=4)
+    a, b = outputs(cfg), outputs(cfg)
+    assert a == b
+    s = run_offline(cfg)
+    assert s["steps"] == 1737 and s["scans"] == 217
+    assert s["rmse_position_m"] < 3.0, s
+    assert s["landmarks_mapped"] == 9
+
+
+@pytest.mark.parametrize("variant", ["fastslam1", "fastslam2"])
+def test_known_map_localisation_is_accurate(small_world, variant):
+    s = run_offline(short_config(small_world, variant, particles=20, seed=5, known_map=True))
+    assert s["rmse_position_m"] < 0.5, s
+    assert s["map_rmse_m"] < 1e-3
+
+
+def swarmslam(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "swarmslam.services.cli.main", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, **kw)
+
+
+@pytest.mark.zenoh
+def test_multiprocess_run_over_zenoh_matches_offline(small_world, tmp_path):
+    out = tmp_path / "run"
+    p = swarmslam("run", "--world", str(small_world), "--loops", "1", "--particles", "10", "--seed", "4",
+                  "--out", str(out), "--quiet", "--run", "ztest")
+    text, _ = p.communicate(timeout=240)
+    assert p.returncode == 0, text
+    s = json.loads((out / "summary.json").read_text())
+    assert s["messages_lost"] == 0 and s["messages_rejected"] == 0
+    assert s["rmse_position_m"] < 3.0 and s["steps"] == 1737
+    rec = read_recording(out / "run.mcap")
+    assert rec.complete
+    topics = rec.topics()
+    for t in ("world", "control", "truth", "scan", "end", *OUTPUT_TOPICS):
+        assert topics.get(t, 0) > 0, t
+    assert topics["control"] == topics["truth"] == topics["pose"] == 1737
+    assert topics["scan"] == topics["particles"] == topics["map"] == topics["map_prior"] == topics["metrics"] == 217
+    # every output message equals the offline engine's, byte for byte
+    cfg = short_config(small_world, "fastslam1", particles=10, seed=4)
+    off = outputs(cfg)
+    for t in OUTPUT_TOPICS:
+        assert [m.data for m in rec.by_topic(t)] == off[t], t
+
+
+@pytest.mark.zenoh
+def test_killed_mapper_stops_the_run_and_is_named(tmp_path):
+    out = tmp_path / "run"
+    p = swarmslam("run", "--rate", "4", "--particles", "10", "--out", str(out), "--quiet", "--run", "ktest")
+    try:
+        mapper = None
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and mapper is None:
+            for c in psutil.Process(p.pid).children(recursive=True):
+                if "mapper" in c.cmdline():
+                    mapper = c
+            time.sleep(0.2)
+        assert mapper is not None, "mapper process not found"
+        time.sleep(4.0)  # mid-run
+        os.kill(mapper.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        text, _ = p.communicate(timeout=30)
+        stopped = time.monotonic() - t_kill
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode != 0
+    assert "mapper" in text and "failed" in text, text
+    assert stopped < 2.0, f"took {stopped:.2f} s to stop"
+    rec = read_recording(out / "run.mcap")
+    assert rec.topics().get("map", 0) > 5  # readable up to the kill
