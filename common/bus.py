@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
@@ -128,17 +129,12 @@ class Bus:
             name = str(sample.key_expr)[len(prefix) :]
             on_change(name, sample.kind == zenoh.SampleKind.PUT)
 
-        self._subscribers.append(self.session.liveliness().declare_subscriber(key(self.run_id, "alive/*"), cb, history=True))
+        self._subscribers.append(
+            self.session.liveliness().declare_subscriber(key(self.run_id, "alive/*"), cb, history=True)
+        )
 
     def close(self) -> None:
-        for s in self._subscribers:
-            try:
-                s.undeclare()
-            except Exception:  # noqa: BLE001 - closing best-effort
-                pass
-        for t in self._tokens:
-            try:
-                t.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
+        for entity in [*self._subscribers, *self._tokens]:
+            with contextlib.suppress(Exception):  # closing is best-effort
+                entity.undeclare()
         self.session.close()

@@ -15,7 +15,14 @@ import numpy as np
 
 ARRAY_EXT = 1
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
-_DTYPES = {0: np.dtype("<f8"), 1: np.dtype("<i8"), 2: np.dtype("<f4"), 3: np.dtype("<i4"), 4: np.dtype("u1"), 5: np.dtype("?")}
+_DTYPES = {
+    0: np.dtype("<f8"),
+    1: np.dtype("<i8"),
+    2: np.dtype("<f4"),
+    3: np.dtype("<i4"),
+    4: np.dtype("u1"),
+    5: np.dtype("?"),
+}
 _CODES = {v: k for k, v in _DTYPES.items()}
 _MAX_NDIM = 6
 

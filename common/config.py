@@ -77,8 +77,14 @@ class FilterConfig:
     pso_threshold_quantile: float = 0.99
     pso_max_iter: int = 10
     adapt_r: str = "static"  # static | anfis | covmatch
-    window: int = 200
+    window: int = 500  # samples in the R-adaptation window (eq. 33), services/mapper/anfis_r.py
     anfis_learning_rate: float = 0.01
+    anfis_gain: float = 0.2  # initial Table 1 singletons: S_q = gain (q - 4) / 2
+    r_statistic: str = "paired"  # paired | innovation (services/mapper/anfis_r.py)
+    r_min_samples: int = 50  # R adapts once the window holds this many samples
+    r_pair_max_gap: int = 1  # paired statistic: pair observations at most this many scans apart
+    r_pair_order: int = 2  # paired statistic: 1 = first differences, 2 = second differences
+    r_gate: float = 15.0  # paired statistic: drop samples above this many robust scales (0: keep all)
     r_floor_sigma: tuple[float, float] = (0.001, 0.01)
     resample_fraction: float = 0.75
     known_map: bool = False

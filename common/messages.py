@@ -143,7 +143,7 @@ def _check_field(topic: str, name: str, spec: Any, value: Any, sizes: dict[str, 
         raise MessageError(topic, f"field {name!r} must have dtype {dtype}, got {value.dtype}")
     if value.ndim != len(shape):
         raise MessageError(topic, f"field {name!r} must have {len(shape)} dimensions, got shape {value.shape}")
-    for dim, want_dim in zip(value.shape, shape):
+    for dim, want_dim in zip(value.shape, shape, strict=True):
         if isinstance(want_dim, int):
             if dim != want_dim:
                 raise MessageError(topic, f"field {name!r} has shape {value.shape}, expected {shape}")

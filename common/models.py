@@ -150,9 +150,7 @@ def gauss_logpdf2(v: np.ndarray, s: np.ndarray) -> np.ndarray:
 # --- unicycle model (v, omega), for wheeled robots such as the MRCLAM ones -------------------
 
 
-def unicycle_predict(
-    pose: np.ndarray, v: np.ndarray | float, w: np.ndarray | float, dt: float
-) -> np.ndarray:
+def unicycle_predict(pose: np.ndarray, v: np.ndarray | float, w: np.ndarray | float, dt: float) -> np.ndarray:
     """Move poses (..., 3) by speed ``v`` and turn rate ``w`` for ``dt`` (Euler step)."""
     x, y, phi = pose[..., 0], pose[..., 1], pose[..., 2]
     vdt = v * dt

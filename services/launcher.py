@@ -35,9 +35,17 @@ CONSUMER_INPUTS = {
     "evaluator": ("world", "truth", "pose", "map", "particles", "end"),
 }
 PUBLISHERS = {
-    "world": "sim", "control": "sim", "truth": "sim", "scan": "sim", "end": "sim",
-    "map_prior": "mapper", "map": "mapper", "particles": "pose_filter", "pose": "pose_filter",
-    "metrics": "evaluator", "summary": "evaluator",
+    "world": "sim",
+    "control": "sim",
+    "truth": "sim",
+    "scan": "sim",
+    "end": "sim",
+    "map_prior": "mapper",
+    "map": "mapper",
+    "particles": "pose_filter",
+    "pose": "pose_filter",
+    "metrics": "evaluator",
+    "summary": "evaluator",
 }
 
 
@@ -110,12 +118,23 @@ class Launcher:
             self.events.put(("lost", name))
 
     def start(self, name: str, argv: list[str]) -> None:
-        cmd = [sys.executable, "-m", "swarmslam.services.cli.main", *argv, "--connect", self.endpoint,
-               "--config", str(self.config_file), "--run", self.cfg.run_id]
+        cmd = [
+            sys.executable,
+            "-m",
+            "swarmslam.services.cli.main",
+            *argv,
+            "--connect",
+            self.endpoint,
+            "--config",
+            str(self.config_file),
+            "--run",
+            self.cfg.run_id,
+        ]
         logf = self.out / f"{name}.log"
         self.logs[name] = logf
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-        self.procs[name] = subprocess.Popen(cmd, stdout=open(logf, "wb"), stderr=subprocess.STDOUT, env=env)
+        with open(logf, "wb") as f:  # the child keeps its own copy of the descriptor
+            self.procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
 
     def _drain_bus(self) -> None:
         while True:
@@ -151,7 +170,9 @@ class Launcher:
                     continue
                 if name not in failed and name in self.procs:
                     failed.append(name)
-                    reason = reason or (f"{name} died (liveliness lost)" if kind == "lost" else f"{name} failed: {st.get('detail', '')}")
+                    reason = reason or (
+                        f"{name} died (liveliness lost)" if kind == "lost" else f"{name} failed: {st.get('detail', '')}"
+                    )
             for name, p in self.procs.items():
                 rc = p.poll()
                 if rc is not None and rc != 0 and name not in failed:
@@ -171,7 +192,7 @@ class Launcher:
 
     def stop_all(self, exclude: list[str] | None = None, grace: float = 5.0) -> None:
         """SIGTERM every running service (the recorder finishes its file), SIGKILL after ``grace``."""
-        for name, p in self.procs.items():
+        for p in self.procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace
@@ -196,16 +217,17 @@ def finish_summary(res: RunResult, launcher: Launcher, wall: float, source: str 
     lost, rejected, per = account(launcher.statuses, source)
     s = dict(res.summary)
     sim_t = float(s.get("sim_time_s") or 0.0)
-    s.update({
-        "wall_s": wall,
-        "realtime_factor": sim_t / wall if wall > 0 else None,
-        "messages_lost": lost,
-        "messages_lost_by_subscription": per,
-        "messages_rejected": rejected,
-        "failed_services": res.failed,
-        "failure": res.reason,
-        "run_id": launcher.cfg.run_id,
-        "recording": str(res.recording) if res.recording else None,
-    })
+    s.update(
+        {
+            "wall_s": wall,
+            "realtime_factor": sim_t / wall if wall > 0 else None,
+            "messages_lost": lost,
+            "messages_lost_by_subscription": per,
+            "messages_rejected": rejected,
+            "failed_services": res.failed,
+            "failure": res.reason,
+            "run_id": launcher.cfg.run_id,
+            "recording": str(res.recording) if res.recording else None,
+        }
+    )
     return s
-

@@ -9,6 +9,7 @@ with the start handshake and flow control. Statuses (ready, progress, done, fail
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import signal
@@ -75,9 +76,16 @@ class Service:
             signal.signal(signal.SIGINT, handler)
 
     def status(self, state: str, detail: str = "") -> None:
-        msg = self.c.stamper.stamp(f"status/{self.name}", {
-            "service": self.name, "state": state, "scan": self.scan, "counters": self.c.as_dict(), "detail": detail,
-        })
+        msg = self.c.stamper.stamp(
+            f"status/{self.name}",
+            {
+                "service": self.name,
+                "state": state,
+                "scan": self.scan,
+                "counters": self.c.as_dict(),
+                "detail": detail,
+            },
+        )
         self.bus.publish(f"status/{self.name}", messages.encode("status", msg))
 
     def maybe_progress(self) -> None:
@@ -149,10 +157,8 @@ def serve_node(node: Any, bus: Bus, idle_timeout: float | None = None) -> int:
         return 0
     except Exception as exc:
         log.exception("%s failed", node.name)
-        try:
+        with contextlib.suppress(Exception):  # the bus may be gone too
             svc.status("failed", f"{type(exc).__name__}: {exc}")
-        except Exception:  # noqa: BLE001 - the bus may be gone too
-            pass
         return 1
 
 

@@ -35,6 +35,14 @@ def small_world(tmp_path: Path) -> Path:
     return p
 
 
-def short_config(world: Path | str, variant: str = "fastslam1", particles: int = 10, seed: int = 3, loops: int = 1, **kw) -> RunConfig:
+def short_config(
+    world: Path | str, variant: str = "fastslam1", particles: int = 10, seed: int = 3, loops: int = 1, **kw
+) -> RunConfig:
     sc = dataclasses.replace(load_scenario("bailey"), loops=loops)
-    return RunConfig(run_id="test", seed=seed, world=str(world), scenario=sc, filter=make_filter_config(variant, particles=particles, **kw))
+    return RunConfig(
+        run_id="test",
+        seed=seed,
+        world=str(world),
+        scenario=sc,
+        filter=make_filter_config(variant, particles=particles, **kw),
+    )

@@ -85,7 +85,9 @@ def test_fastslam2_proposal_is_kalman_update_of_pose():
     # pose with the measurement, landmark uncertainty folded into the noise
     poses = np.array([[0.0, 0.0, 0.0]])
     pv = np.array([np.diag([0.04, 0.04, 0.001])])
-    obs = ScanObservation(np.array([[10.2, 0.01]]), np.array([[[10.0, 0.0]]]), np.array([[np.eye(2) * 0.01]]), np.diag([0.01, 1e-4]))
+    obs = ScanObservation(
+        np.array([[10.2, 0.01]]), np.array([[[10.0, 0.0]]]), np.array([[np.eye(2) * 0.01]]), np.diag([0.01, 1e-4])
+    )
     mean, cov = gaussian_proposal(poses, pv, obs)
     from swarmslam.common.models import observe_jacobians
 

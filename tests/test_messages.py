@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import struct
 
 import msgpack
@@ -18,8 +19,16 @@ from swarmslam.common.node import SequenceError, SequenceTracker
 def particles_msg(m: int = 4) -> dict:
     rng = np.random.default_rng(0)
     return {
-        "seq": 3, "scan": 3, "step": 24, "t": 0.6, "poses": rng.normal(size=(m, 3)), "logw": np.full(m, -np.log(m)),
-        "ancestors": np.arange(m, dtype=np.int64), "resampled": False, "neff": float(m), "stats": {"pso_iterations": 0},
+        "seq": 3,
+        "scan": 3,
+        "step": 24,
+        "t": 0.6,
+        "poses": rng.normal(size=(m, 3)),
+        "logw": np.full(m, -np.log(m)),
+        "ancestors": np.arange(m, dtype=np.int64),
+        "resampled": False,
+        "neff": float(m),
+        "stats": {"pso_iterations": 0},
     }
 
 
@@ -73,10 +82,8 @@ def test_garbage_and_hostile_lengths_are_rejected():
 @given(st.binary(max_size=512))
 def test_random_bytes_never_crash_the_decoder(data):
     for topic in ("control", "scan", "particles", "map_prior"):
-        try:
+        with contextlib.suppress(MessageError):
             messages.decode(topic, data)
-        except MessageError:
-            pass
 
 
 @settings(max_examples=200, deadline=None)

@@ -44,8 +44,8 @@ def test_observe_jacobians_match_finite_differences():
         lm = pose[:2] + rng.uniform(2, 20, size=2) * rng.choice([-1, 1], size=2)
         zp, hv, hf = observe_jacobians(pose, lm)
         np.testing.assert_allclose(zp, observe(pose, lm))
-        np.testing.assert_allclose(hv, _num_jac(lambda p: observe(p, lm), pose), atol=1e-6)
-        np.testing.assert_allclose(hf, _num_jac(lambda m: observe(pose, m), lm), atol=1e-6)
+        np.testing.assert_allclose(hv, _num_jac(lambda p, lm=lm: observe(p, lm), pose), atol=1e-6)
+        np.testing.assert_allclose(hf, _num_jac(lambda m, pose=pose: observe(pose, m), lm), atol=1e-6)
 
 
 def test_motion_jacobians_match_finite_differences():

@@ -43,15 +43,34 @@ def test_known_map_localisation_is_accurate(small_world, variant):
 
 
 def swarmslam(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "swarmslam.services.cli.main", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "swarmslam.services.cli.main", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kw,
+    )
 
 
 @pytest.mark.zenoh
 def test_multiprocess_run_over_zenoh_matches_offline(small_world, tmp_path):
     out = tmp_path / "run"
-    p = swarmslam("run", "--world", str(small_world), "--loops", "1", "--particles", "10", "--seed", "4",
-                  "--out", str(out), "--quiet", "--run", "ztest")
+    p = swarmslam(
+        "run",
+        "--world",
+        str(small_world),
+        "--loops",
+        "1",
+        "--particles",
+        "10",
+        "--seed",
+        "4",
+        "--out",
+        str(out),
+        "--quiet",
+        "--run",
+        "ztest",
+    )
     text, _ = p.communicate(timeout=240)
     assert p.returncode == 0, text
     s = json.loads((out / "summary.json").read_text())

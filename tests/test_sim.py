@@ -29,7 +29,11 @@ def test_true_path_matches_bailey_to_1e6(bailey_mat):
 
 def test_noise_depends_on_seed_only(small_world):
     def stream(cfg):
-        return [(t, m["u"].tobytes() if t == "control" else m.get("z", np.zeros(0)).tobytes()) for _, t, m in sim_source(cfg) if t in ("control", "scan")]
+        return [
+            (t, m["u"].tobytes() if t == "control" else m.get("z", np.zeros(0)).tobytes())
+            for _, t, m in sim_source(cfg)
+            if t in ("control", "scan")
+        ]
 
     a = short_config(small_world, "fastslam1", particles=5, seed=9)
     b = dataclasses.replace(a, filter=make_filter_config("fastslam2", particles=50))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -35,10 +35,18 @@ def register(sub) -> None:
         "or a message was lost.",
     )
     add_run_options(p)
-    p.add_argument("--rate", type=rate_type, default=0.0, metavar="max|FACTOR",
-                   help="'max' (default): as fast as the services allow, without loss; FACTOR: sim time at FACTOR x real time")
-    p.add_argument("--out", metavar="DIR", help="folder for run.mcap, summary.json, config.json and service logs "
-                   "(default recordings/<run id>)")
+    p.add_argument(
+        "--rate",
+        type=rate_type,
+        default=0.0,
+        metavar="max|FACTOR",
+        help="'max' (default): as fast as the services allow, without loss; FACTOR: sim time at FACTOR x real time",
+    )
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="folder for run.mcap, summary.json, config.json and service logs (default recordings/<run id>)",
+    )
     p.add_argument("--viewer", action="store_true", help="also start the Rerun monitor and spawn the viewer")
     p.add_argument("--save-rrd", metavar="FILE", help="also start the Rerun monitor and save an .rrd file")
     p.add_argument("--timeout", type=float, metavar="S", help="stop the run after S seconds of wall time")
@@ -47,13 +55,15 @@ def register(sub) -> None:
 
 
 def default_run_id(cfg) -> str:
-    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     return f"{cfg.filter.variant}-m{cfg.filter.particles}-s{cfg.seed}-{stamp}"
 
 
 def print_summary(s: dict[str, Any]) -> None:
-    print(f"\nswarmslam run {s.get('run_id')}: {s.get('variant')} with {s.get('particles')} particles, "
-          f"seed {s.get('seed')}, scenario {s.get('scenario')}, world {s.get('world')}")
+    print(
+        f"\nswarmslam run {s.get('run_id')}: {s.get('variant')} with {s.get('particles')} particles, "
+        f"seed {s.get('seed')}, scenario {s.get('scenario')}, world {s.get('world')}"
+    )
     for k, label, unit in TABLE:
         v = s.get(k)
         text = "n/a" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
@@ -93,7 +103,11 @@ def run(args: argparse.Namespace) -> int:
         launcher.start("pose_filter", ["pose-filter"])
         expect = "pose_filter,mapper,evaluator,recorder"
         if args.viewer or args.save_rrd:
-            mon = ["monitor"] + (["--viewer"] if args.viewer else []) + (["--save", args.save_rrd] if args.save_rrd else [])
+            mon = (
+                ["monitor"]
+                + (["--viewer"] if args.viewer else [])
+                + (["--save", args.save_rrd] if args.save_rrd else [])
+            )
             launcher.start("monitor", mon)
         rate = "max" if args.rate == 0 else str(args.rate)
         launcher.start("sim", ["sim", "--rate", rate, "--expect", expect])

@@ -9,7 +9,9 @@ from swarmslam.common.config import list_scenarios, load_scenario
 
 
 def register(sub) -> None:
-    p = sub.add_parser("scenarios", help="list the scenario presets", description="List the scenario presets shipped with swarmslam.")
+    p = sub.add_parser(
+        "scenarios", help="list the scenario presets", description="List the scenario presets shipped with swarmslam."
+    )
     p.add_argument("--show", metavar="NAME", help="print every parameter of one preset")
     p.set_defaults(func=run)
 

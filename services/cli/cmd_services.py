@@ -30,18 +30,44 @@ def register(sub) -> None:
         add_run_options(p)
         add_bus_options(p)
         if name == "sim":
-            p.add_argument("--rate", type=rate_type, default=0.0, metavar="max|FACTOR",
-                           help="'max' (default): as fast as the services allow; FACTOR: sim time at FACTOR x real time")
-            p.add_argument("--window", type=int, default=20, metavar="SCANS",
-                           help="at --rate max, run at most this many scans ahead of the evaluator (default 20)")
-            p.add_argument("--expect", default=",".join(SERVICES), metavar="LIST",
-                           help=f"comma-separated services to wait for before starting (default {','.join(SERVICES)})")
-            p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S", help="give up when they are not ready after S seconds")
+            p.add_argument(
+                "--rate",
+                type=rate_type,
+                default=0.0,
+                metavar="max|FACTOR",
+                help="'max' (default): as fast as the services allow; FACTOR: sim time at FACTOR x real time",
+            )
+            p.add_argument(
+                "--window",
+                type=int,
+                default=20,
+                metavar="SCANS",
+                help="at --rate max, run at most this many scans ahead of the evaluator (default 20)",
+            )
+            p.add_argument(
+                "--expect",
+                default=",".join(SERVICES),
+                metavar="LIST",
+                help=f"comma-separated services to wait for before starting (default {','.join(SERVICES)})",
+            )
+            p.add_argument(
+                "--ready-timeout",
+                type=float,
+                default=60.0,
+                metavar="S",
+                help="give up when they are not ready after S seconds",
+            )
         if name == "record":
-            p.add_argument("--out", default="recordings", metavar="DIR", help="folder for <run>.mcap (default recordings/)")
+            p.add_argument(
+                "--out", default="recordings", metavar="DIR", help="folder for <run>.mcap (default recordings/)"
+            )
             p.add_argument("--file", metavar="FILE", help="exact output path (overrides --out)")
-            p.add_argument("--expect", default="sim,pose_filter,mapper,evaluator", metavar="LIST",
-                           help="services whose 'done' ends the recording (default sim,pose_filter,mapper,evaluator)")
+            p.add_argument(
+                "--expect",
+                default="sim,pose_filter,mapper,evaluator",
+                metavar="LIST",
+                help="services whose 'done' ends the recording (default sim,pose_filter,mapper,evaluator)",
+            )
         p.set_defaults(func=lambda a, n=name: start(n, a))
 
 
@@ -56,7 +82,9 @@ def start(name: str, args: argparse.Namespace) -> int:
         bus = open_bus(args, cfg.run_id, "sim")
         try:
             expect = [s for s in args.expect.split(",") if s]
-            return service.serve_sim(node, bus, expect, rate=args.rate, window=args.window, ready_timeout=args.ready_timeout)
+            return service.serve_sim(
+                node, bus, expect, rate=args.rate, window=args.window, ready_timeout=args.ready_timeout
+            )
         finally:
             bus.close()
     if name == "record":

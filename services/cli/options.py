@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from swarmslam.common.config import VARIANTS, RunConfig, load_scenario, make_filter_config
@@ -26,28 +30,68 @@ def rate_type(text: str) -> float:
 def add_run_options(p: argparse.ArgumentParser) -> None:
     """The options every filter-running command accepts (run, the single services, replay, reprocess)."""
     g = p.add_argument_group("run configuration")
-    g.add_argument("--config", metavar="FILE", help="a run configuration JSON (e.g. from a recording); options below override it")
-    g.add_argument("--world", metavar="FILE", help="world: Bailey's .mat, a JSON with landmarks/waypoints, or 'default' (the project's own)")
-    g.add_argument("--scenario", metavar="NAME", help="noise and sensor preset (see 'swarmslam scenarios') or a preset .json file; default bailey")
+    g.add_argument(
+        "--config", metavar="FILE", help="a run configuration JSON (e.g. from a recording); options below override it"
+    )
+    g.add_argument(
+        "--world",
+        metavar="FILE",
+        help="world: Bailey's .mat, a JSON with landmarks/waypoints, or 'default' (the project's own)",
+    )
+    g.add_argument(
+        "--scenario",
+        metavar="NAME",
+        help="noise and sensor preset (see 'swarmslam scenarios') or a preset .json file; default bailey",
+    )
     g.add_argument("--variant", choices=sorted(VARIANTS), help="named filter variant; default fastslam1")
     g.add_argument("--particles", type=int, metavar="M", help="number of particles; default 100")
     g.add_argument("--sampler", choices=["prior", "pso", "fastslam2"], help="pose sampler (overrides the variant's)")
-    g.add_argument("--weighting", choices=["paper", "corrected"], help="PSO weighting rule: the paper's likelihood, or the importance-corrected one")
+    g.add_argument(
+        "--weighting",
+        choices=["paper", "corrected"],
+        help="PSO weighting rule: the paper's likelihood, or the importance-corrected one",
+    )
     g.add_argument("--swarms", type=int, metavar="K", help="number of PSO sub-swarms (1 = the paper's single swarm)")
     g.add_argument("--pso-max-iter", type=int, metavar="N", help="PSO iteration cap per scan")
-    g.add_argument("--pso-threshold", type=float, metavar="Q", help="PSO stops when the best fitness is below the chi-square quantile Q (e.g. 0.99)")
-    g.add_argument("--adapt-r", choices=["static", "anfis", "covmatch"], help="measurement covariance R: fixed, ANFIS-adapted, or covariance matching")
-    g.add_argument("--known-map", action="store_true", default=None, help="seed the mapper with the true landmarks (localisation only)")
-    g.add_argument("--seed", type=int, metavar="S", help="random seed; the simulator's noise depends on it alone; default 1")
+    g.add_argument(
+        "--pso-threshold",
+        type=float,
+        metavar="Q",
+        help="PSO stops when the best fitness is below the chi-square quantile Q (e.g. 0.99)",
+    )
+    g.add_argument(
+        "--adapt-r",
+        choices=["static", "anfis", "covmatch"],
+        help="measurement covariance R: fixed, ANFIS-adapted, or covariance matching",
+    )
+    g.add_argument(
+        "--known-map",
+        action="store_true",
+        default=None,
+        help="seed the mapper with the true landmarks (localisation only)",
+    )
+    g.add_argument(
+        "--seed", type=int, metavar="S", help="random seed; the simulator's noise depends on it alone; default 1"
+    )
     g.add_argument("--loops", type=int, metavar="L", help="laps of the waypoint loop; default 2")
-    g.add_argument("--run", dest="run_id", metavar="ID", help="run id: names the run's Zenoh key space swarmslam/<ID>/ and its folder")
+    g.add_argument(
+        "--run",
+        dest="run_id",
+        metavar="ID",
+        help="run id: names the run's Zenoh key space swarmslam/<ID>/ and its folder",
+    )
 
 
-def config_from_args(args: argparse.Namespace) -> RunConfig:
-    """Build the RunConfig from --config (if any) and the explicit options on top."""
-    base = RunConfig()
+def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
+    """Build the RunConfig from a base and the explicit options on top.
+
+    The base is --config if given, else ``base`` (e.g. a recording's configuration, so that
+    reprocess and replay vary only what the user names), else the defaults.
+    """
     if getattr(args, "config", None):
         base = RunConfig.from_dict(json.loads(Path(args.config).read_text()))
+    elif base is None:
+        base = RunConfig()
     sc = base.scenario
     if args.scenario:
         sc = load_scenario(args.scenario)
@@ -65,7 +109,10 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         "known_map": args.known_map,
     }
     if args.variant or any(v is not None for v in overrides.values()):
-        keep = {k: getattr(fc, k) for k in ("particles", "weighting", "swarms", "pso_max_iter", "pso_threshold_quantile", "known_map")}
+        keep = {
+            k: getattr(fc, k)
+            for k in ("particles", "weighting", "swarms", "pso_max_iter", "pso_threshold_quantile", "known_map")
+        }
         variant = args.variant or fc.variant
         if not args.variant:  # keep the base's sampler and R rule unless a new variant is named
             keep.update(sampler=fc.sampler, adapt_r=fc.adapt_r)
@@ -78,3 +125,19 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         scenario=sc,
         filter=fc,
     )
+
+
+@contextmanager
+def warnings_to_stderr(command: str) -> Iterator[None]:
+    """Print the warnings raised inside as one line each, ``swarmslam CMD: warning: ...``.
+
+    Warnings such as a salvaged recording or differing package versions are for the user, not
+    a traceback-style ``file:line: UserWarning`` report.
+    """
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            yield
+        finally:
+            for w in caught:
+                print(f"swarmslam {command}: warning: {w.message}", file=sys.stderr)

@@ -48,7 +48,7 @@ class EvaluatorNode:
 
     def handle(self, topic: str, msg: dict[str, Any]) -> list[Output]:
         if topic == "world":
-            self.truth_map = {int(i): p for i, p in zip(msg["ids"], msg["landmarks"])}
+            self.truth_map = {int(i): p for i, p in zip(msg["ids"], msg["landmarks"], strict=True)}
             r = msg.get("r_true")
             self.r_true = None if r is None else [float(np.sqrt(r[0, 0])), float(np.degrees(np.sqrt(r[1, 1])))]
         elif topic == "truth":
@@ -93,14 +93,20 @@ class EvaluatorNode:
         return out
 
     def _metrics(self, m: dict[str, Any], sp: dict[str, Any]) -> dict[str, Any]:
-        for i, mu in zip(m["ids"], m["mean"]):
+        for i, mu in zip(m["ids"], m["mean"], strict=True):
             self.map_est[int(i)] = mu
         self.last_r = m["r"]
         assert self.truth_map is not None
         return {
-            "scan": m["scan"], "step": m["step"], "t": m["t"],
-            "pos_err": sp["pos"], "head_err_deg": float(np.degrees(sp["head"])), "best_pos_err": sp["best"],
-            "nees": sp["nees"], "map_rmse": map_rmse(self.map_est, self.truth_map), "landmarks": len(self.map_est),
+            "scan": m["scan"],
+            "step": m["step"],
+            "t": m["t"],
+            "pos_err": sp["pos"],
+            "head_err_deg": float(np.degrees(sp["head"])),
+            "best_pos_err": sp["best"],
+            "nees": sp["nees"],
+            "map_rmse": map_rmse(self.map_est, self.truth_map),
+            "landmarks": len(self.map_est),
         }
 
     def summary(self) -> dict[str, Any]:

@@ -35,6 +35,8 @@ class MapperNode:
         self.particles: dict[int, dict[str, Any]] = {}
         self.k = 0
         self.prior_sent = False
+        m = cfg.filter.particles
+        self.w_prior = np.full(m, 1.0 / m)  # particle weights before the next scan's likelihood
         self.total_scans: int | None = None
 
     @property
@@ -73,10 +75,20 @@ class MapperNode:
                 known, _ = maps.split(scan["ids"])
                 ids = scan["ids"][known]
                 mean, cov = maps.gather(ids)
-                out.append(("map_prior", {
-                    "scan": self.k, "step": scan["step"], "t": scan["t"],
-                    "ids": ids, "mean": mean, "cov": cov, "r": self.adapter.r.copy(),
-                }))
+                out.append(
+                    (
+                        "map_prior",
+                        {
+                            "scan": self.k,
+                            "step": scan["step"],
+                            "t": scan["t"],
+                            "ids": ids,
+                            "mean": mean,
+                            "cov": cov,
+                            "r": self.adapter.r.copy(),
+                        },
+                    )
+                )
                 self.prior_sent = True
             p = self.particles.pop(self.k, None)
             if p is None:
@@ -96,7 +108,11 @@ class MapperNode:
         w = np.exp(p["logw"])
         stats: dict[str, Any] = {"reobserved": int(len(known)), "new": int(len(new)), "landmarks": maps.size}
         if len(known):
-            upd = maps.update(scan["ids"][known], p["poses"], scan["z"][known], r)
+            kid = scan["ids"][known]
+            upd = maps.update(kid, p["poses"], scan["z"][known], r)
+            set_context = getattr(self.adapter, "set_context", None)
+            if set_context is not None:  # rules that pair a landmark's innovations across scans (anfis_r)
+                set_context(scan["scan"], kid, self.w_prior)
             _, astats = self.adapter.update(upd, w)
             stats.update(astats)
         if len(new):
@@ -106,7 +122,14 @@ class MapperNode:
         mean, cov = maps.estimate(ids, w) if len(ids) else (np.zeros((0, 2)), np.zeros((0, 2, 2)))
         if p["resampled"]:
             maps.reorder(p["ancestors"])
+        self.w_prior = np.full_like(w, 1.0 / len(w)) if p["resampled"] else w
         return {
-            "scan": scan["scan"], "step": scan["step"], "t": scan["t"], "ids": ids,
-            "mean": mean, "cov": cov, "r": self.adapter.r.copy(), "stats": stats,
+            "scan": scan["scan"],
+            "step": scan["step"],
+            "t": scan["t"],
+            "ids": ids,
+            "mean": mean,
+            "cov": cov,
+            "r": self.adapter.r.copy(),
+            "stats": stats,
         }

@@ -77,7 +77,9 @@ class LandmarkMaps:
     def add_known(self, ids: np.ndarray, positions: np.ndarray) -> None:
         """Seed landmarks at their true positions with negligible covariance (``--known-map``)."""
         m, n = self.particles, len(ids)
-        self.insert(ids, np.broadcast_to(positions, (m, n, 2)), np.broadcast_to(KNOWN_MAP_VARIANCE * np.eye(2), (m, n, 2, 2)))
+        self.insert(
+            ids, np.broadcast_to(positions, (m, n, 2)), np.broadcast_to(KNOWN_MAP_VARIANCE * np.eye(2), (m, n, 2, 2))
+        )
 
     def update(self, ids: np.ndarray, poses: np.ndarray, z: np.ndarray, r: np.ndarray) -> EkfUpdate:
         """EKF-update landmarks ``ids`` of every particle with measurements z (K, 2) from poses (M, 3)."""
@@ -102,4 +104,8 @@ class LandmarkMaps:
 
     def state(self) -> dict[str, Any]:
         n = self.size
-        return {"ids": np.array(self.ids, dtype=np.int64), "means": self.means[:, :n].copy(), "covs": self.covs[:, :n].copy()}
+        return {
+            "ids": np.array(self.ids, dtype=np.int64),
+            "means": self.means[:, :n].copy(),
+            "covs": self.covs[:, :n].copy(),
+        }

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarmslam.common.models import inv2, innovation, mahalanobis2, observe_jacobians
+from swarmslam.common.models import innovation, inv2, mahalanobis2, observe_jacobians
 
 
 @dataclass(frozen=True)

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 from swarmslam.common.config import RunConfig
 from swarmslam.common.models import MotionModel
 from swarmslam.common.node import Output
@@ -105,8 +103,14 @@ class PoseFilterNode:
         res = pf.update(obs, n_new=len(scan["ids"]) - len(rows))
         est = pose_estimate(res.poses, res.logw)
         particles = {
-            "scan": scan["scan"], "step": scan["step"], "t": scan["t"],
-            "poses": res.poses, "logw": res.logw, "ancestors": res.ancestors,
-            "resampled": res.resampled, "neff": res.neff, "stats": res.stats,
+            "scan": scan["scan"],
+            "step": scan["step"],
+            "t": scan["t"],
+            "poses": res.poses,
+            "logw": res.logw,
+            "ancestors": res.ancestors,
+            "resampled": res.resampled,
+            "neff": res.neff,
+            "stats": res.stats,
         }
         return [("particles", particles), self._pose(c, est)]

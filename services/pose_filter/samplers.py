@@ -79,11 +79,7 @@ def sample_fastslam2(poses, pv, obs, cfg, rng) -> SampleResult:
     mean, cov = gaussian_proposal(poses, pv, obs)
     xs = sample_gauss3(mean, cov, rng)
     xs[:, 2] = wrap(xs[:, 2])
-    dlogw = (
-        scan_loglik(xs, obs)
-        + gauss_logpdf3(delta_pose(xs, poses), pv)
-        - gauss_logpdf3(delta_pose(xs, mean), cov)
-    )
+    dlogw = scan_loglik(xs, obs) + gauss_logpdf3(delta_pose(xs, poses), pv) - gauss_logpdf3(delta_pose(xs, mean), cov)
     return SampleResult(xs, dlogw, np.zeros_like(pv), {})
 
 

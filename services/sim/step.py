@@ -29,7 +29,14 @@ def _pi_to_pi(a: float) -> float:
 
 
 def compute_steering(
-    x: tuple[float, float, float], wp: np.ndarray, iwp: int, min_d: float, g: float, rate_g: float, max_g: float, dt: float
+    x: tuple[float, float, float],
+    wp: np.ndarray,
+    iwp: int,
+    min_d: float,
+    g: float,
+    rate_g: float,
+    max_g: float,
+    dt: float,
 ) -> tuple[float, int]:
     """New steer angle and waypoint index (-1 once the last waypoint is reached), as Bailey's."""
     cx, cy = wp[iwp]
@@ -111,8 +118,14 @@ class Simulator:
         if st.done:
             raise RuntimeError("simulator already finished")
         g, iwp = compute_steering(
-            st.pose, self.world.waypoints, st.iwp, sc.at_waypoint, st.steer,
-            math.radians(sc.steer_rate_deg), math.radians(sc.max_steer_deg), sc.dt,
+            st.pose,
+            self.world.waypoints,
+            st.iwp,
+            sc.at_waypoint,
+            st.steer,
+            math.radians(sc.steer_rate_deg),
+            math.radians(sc.max_steer_deg),
+            sc.dt,
         )
         if iwp == -1 and st.loops_left > 1:
             iwp, st.loops_left = 0, st.loops_left - 1
@@ -125,7 +138,11 @@ class Simulator:
             )
         x, y, phi = st.pose
         vdt = sc.speed * sc.dt
-        st.pose = (x + vdt * math.cos(g + phi), y + vdt * math.sin(g + phi), _pi_to_pi(phi + vdt * math.sin(g) / sc.wheelbase))
+        st.pose = (
+            x + vdt * math.cos(g + phi),
+            y + vdt * math.sin(g + phi),
+            _pi_to_pi(phi + vdt * math.sin(g) / sc.wheelbase),
+        )
         st.steer, st.iwp = g, iwp
         st.step += 1
         st.done = iwp == -1
@@ -135,10 +152,17 @@ class Simulator:
         pose = np.array(st.pose)
         out: list[Output] = [
             ("truth", {"step": st.step, "t": t, "pose": pose}),
-            ("control", {
-                "step": st.step, "t": t, "dt": sc.dt, "u": np.array([sc.speed, g]) + noise,
-                "scan_follows": scan_now, "last": st.done,
-            }),
+            (
+                "control",
+                {
+                    "step": st.step,
+                    "t": t,
+                    "dt": sc.dt,
+                    "u": np.array([sc.speed, g]) + noise,
+                    "scan_follows": scan_now,
+                    "last": st.done,
+                },
+            ),
         ]
         if scan_now:
             out.append(("scan", self._scan(pose, t)))

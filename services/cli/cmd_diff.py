@@ -1,0 +1,51 @@
+"""``swarmslam diff``: compare two recordings channel by channel, message by message, on bytes."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from swarmslam.common import messages
+from swarmslam.services.cli.options import warnings_to_stderr
+from swarmslam.services.replay_offline import diff_recordings, load_recording
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "diff",
+        help="compare two recordings message by message; exit 1 on any difference",
+        description="Compare two MCAP recordings channel by channel, message by message, on the messages' bytes. "
+        "Prints each channel's message counts in A and B and how many messages differ, then the first differing "
+        "message (topic, position, sequence number, sim time) and its first differing field (for arrays the "
+        "first differing element and both values). Exit status 0 when identical, 1 on any difference. A "
+        "truncated recording is compared as far as it can be salvaged (with a warning).",
+    )
+    p.add_argument("a", metavar="A.mcap", help="the reference recording")
+    p.add_argument("b", metavar="B.mcap", help="the recording to compare with it")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--topics",
+        nargs="+",
+        metavar="TOPIC",
+        help=f"compare only these channels (default: the outputs present in either file: "
+        f"{', '.join(messages.OUTPUT_TOPICS)}); name input topics to compare the simulator streams too",
+    )
+    g.add_argument(
+        "--all-topics",
+        action="store_true",
+        help="compare every channel present in either file, inputs and status/<service> included",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    with warnings_to_stderr("diff"):
+        if args.all_topics:
+            ra, rb = load_recording(args.a), load_recording(args.b)
+            topics = list(dict.fromkeys([*ra.topics(), *rb.topics()]))
+            result = diff_recordings(ra, rb, topics)
+        else:
+            result = diff_recordings(args.a, args.b, args.topics)
+    print(f"A: {result.path_a}\nB: {result.path_b}")
+    print(result.describe())
+    return 0 if result.identical else 1
