@@ -43,8 +43,8 @@ def make_config(
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    listen = list(listen) or [DEFAULT_LISTEN]
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if mode != "client":  # clients only connect; peers and routers listen, on loopback by default
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen) or [DEFAULT_LISTEN]))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", str(BLOCK_WAIT_US))
     for k, v in (extra or {}).items():

@@ -15,6 +15,7 @@ import queue
 import signal
 import threading
 import time
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 from swarmslam.common import messages
@@ -162,21 +163,46 @@ def serve_node(node: Any, bus: Bus, idle_timeout: float | None = None) -> int:
         return 1
 
 
-def serve_sim(
-    node: Any,
-    bus: Bus,
+Batch = list[tuple[str, bytes, dict[str, Any]]]  # one control step's (topic, bytes, decoded message)
+
+
+def sim_batches(node: Any, svc: Service) -> Iterator[Batch]:
+    """The simulator's messages, stamped and encoded, one control step per batch."""
+
+    def enc(outs: list[tuple[str, dict[str, Any]]]) -> Batch:
+        batch = []
+        for topic, payload in outs:
+            msg = svc.c.stamper.stamp(topic, payload)
+            batch.append((topic, messages.encode(topic, msg), msg))
+        return batch
+
+    yield enc(node.start())
+    while not node.finished:
+        yield enc(node.step())
+
+
+def serve_sim(node: Any, bus: Bus, expect: list[str], rate: float = 0.0, window: int = 20, ready_timeout: float = 60.0) -> int:
+    """Run the simulator as the run's source (see :func:`serve_source`)."""
+    svc = Service(bus, "sim")
+    return serve_source(svc, sim_batches(node, svc), expect, rate, window, ready_timeout)
+
+
+def serve_source(
+    svc: Service,
+    batches: Iterable[Batch],
     expect: list[str],
     rate: float = 0.0,
     window: int = 20,
     ready_timeout: float = 60.0,
 ) -> int:
-    """Publish the simulator's streams once every expected service is ready.
+    """Publish a run's input streams once every expected service is ready.
 
-    ``rate`` 0 runs as fast as the consumers allow, at most ``window`` scans ahead of the
-    slowest flow-control topic (the evaluator's metrics if expected, else the mapper's map);
-    a positive rate paces sim time at that multiple of real time.
+    ``batches`` yields one control step's messages at a time (the simulator, or a recording
+    being replayed). ``rate`` 0 runs as fast as the consumers allow, at most ``window`` scans
+    ahead of the slowest flow-control topic (the evaluator's metrics if expected, else the
+    mapper's map); a positive rate paces sim time at that multiple of real time.
     """
-    svc = Service(bus, "sim")
+    bus = svc.bus
     svc.install_signals()
     alive: dict[str, bool] = {}
     lock = threading.Condition()
@@ -198,7 +224,7 @@ def serve_sim(
             if svc.stop.is_set() or time.monotonic() > deadline:
                 missing = [s for s in expect if not alive.get(s)]
                 svc.status("failed", f"services not ready: {missing}")
-                log.error("sim: services not ready after %.0f s: %s", ready_timeout, ", ".join(missing))
+                log.error("%s: services not ready after %.0f s: %s", svc.name, ready_timeout, ", ".join(missing))
                 return 1
             lock.wait(0.1)
     time.sleep(0.3)  # subscriber declarations propagate asynchronously; the tokens came after them
@@ -216,33 +242,43 @@ def serve_sim(
                 done_scan["k"] = max(done_scan["k"], msg["scan"])
 
     start = time.monotonic()
+    scans = 0
+    finished = False
     try:
-        for topic, payload in node.start():
-            svc.publish(topic, payload)
-        while not node.finished and not svc.stop.is_set():
-            outs = node.step()
-            for topic, payload in outs:
-                svc.publish(topic, payload)
-            if rate > 0:
-                t_sim = outs[0][1]["t"]
+        for batch in batches:
+            if svc.stop.is_set():
+                break
+            t_sim = None
+            for topic, data, msg in batch:
+                bus.publish(topic, data)
+                if topic not in svc.c.stamper.sent or svc.c.stamper.sent[topic] <= msg["seq"]:
+                    svc.c.stamper.sent[topic] = msg["seq"] + 1
+                if topic == "scan":
+                    scans += 1
+                    svc.scan = msg["scan"]
+                if topic == "end":
+                    finished = True
+                t_sim = msg.get("t", t_sim)
+            if rate > 0 and isinstance(t_sim, float):
                 lag = start + t_sim / rate - time.monotonic()
                 if lag > 0:
                     time.sleep(lag)
             if flow:
                 drain(False)
-                while node.scans - 1 - done_scan["k"] > window and not svc.stop.is_set():
+                while scans - 1 - done_scan["k"] > window and not svc.stop.is_set():
                     if any(alive.get(s) is False for s in expect):
                         lost = [s for s in expect if alive.get(s) is False]
                         svc.status("failed", f"service lost: {lost}")
                         return 1
                     drain(True)
             svc.maybe_progress()
-        if svc.stop.is_set() and not node.finished:
+        if not finished:
             svc.status("stopped", "stopped before the end of the run")
             return 0
         svc.status("done")
         return 0
     except Exception as exc:
-        log.exception("sim failed")
-        svc.status("failed", f"{type(exc).__name__}: {exc}")
+        log.exception("%s failed", svc.name)
+        with contextlib.suppress(Exception):
+            svc.status("failed", f"{type(exc).__name__}: {exc}")
         return 1

@@ -116,3 +116,40 @@ def test_killed_mapper_stops_the_run_and_is_named(tmp_path):
     assert stopped < 2.0, f"took {stopped:.2f} s to stop"
     rec = read_recording(out / "run.mcap")
     assert rec.topics().get("map", 0) > 5  # readable up to the kill
+
+
+@pytest.mark.zenoh
+def test_replay_on_the_bus_reproduces_every_output(small_world, tmp_path):
+    from swarmslam.services.replay_offline import diff_recordings
+
+    run = tmp_path / "run"
+    p = swarmslam(
+        "run",
+        "--world",
+        str(small_world),
+        "--loops",
+        "1",
+        "--particles",
+        "8",
+        "--seed",
+        "6",
+        "--out",
+        str(run),
+        "--quiet",
+        "--run",
+        "rtest",
+    )
+    text, _ = p.communicate(timeout=240)
+    assert p.returncode == 0, text
+    rep = tmp_path / "replay"
+    p = swarmslam("replay", str(run / "run.mcap"), "--out", str(rep), "--quiet")
+    text, _ = p.communicate(timeout=240)
+    assert p.returncode == 0, text
+    s = json.loads((rep / "summary.json").read_text())
+    assert s["messages_lost"] == 0
+    assert diff_recordings(run / "run.mcap", rep / "run.mcap").identical
+    p = swarmslam("replay", str(run / "run.mcap"), "--out", str(tmp_path / "other"), "--particles", "9", "--quiet")
+    text, _ = p.communicate(timeout=240)
+    assert p.returncode == 0, text
+    d = diff_recordings(run / "run.mcap", tmp_path / "other" / "run.mcap")
+    assert not d.identical and d.first is not None

@@ -74,17 +74,26 @@ def print_summary(s: dict[str, Any]) -> None:
         print(f"  FAILED: {s['failure']}")
 
 
+CONSUMERS = "pose_filter,mapper,evaluator,recorder"
+
+
 def run(args: argparse.Namespace) -> int:
     import dataclasses
-
-    from tqdm import tqdm
-
-    from swarmslam.services.launcher import Launcher, finish_summary
 
     cfg = config_from_args(args)
     if not args.run_id:
         cfg = dataclasses.replace(cfg, run_id=default_run_id(cfg))
     out = Path(args.out) if args.out else Path("recordings") / cfg.run_id
+    rate = "max" if args.rate == 0 else str(args.rate)
+    return launch(cfg, out, ["sim", "--rate", rate, "--expect", CONSUMERS], args)
+
+
+def launch(cfg, out: Path, source_argv: list[str], args: argparse.Namespace) -> int:
+    """Start recorder, evaluator, mapper, pose filter (and monitor), then the source; supervise; report."""
+    from tqdm import tqdm
+
+    from swarmslam.services.launcher import Launcher, finish_summary
+
     launcher = Launcher(cfg, out)
     recording = out / "run.mcap"
     bar = None if args.quiet else tqdm(desc="scans", unit="scan", dynamic_ncols=True)
@@ -101,7 +110,6 @@ def run(args: argparse.Namespace) -> int:
         launcher.start("evaluator", ["evaluator"])
         launcher.start("mapper", ["mapper"])
         launcher.start("pose_filter", ["pose-filter"])
-        expect = "pose_filter,mapper,evaluator,recorder"
         if args.viewer or args.save_rrd:
             mon = (
                 ["monitor"]
@@ -109,8 +117,7 @@ def run(args: argparse.Namespace) -> int:
                 + (["--save", args.save_rrd] if args.save_rrd else [])
             )
             launcher.start("monitor", mon)
-        rate = "max" if args.rate == 0 else str(args.rate)
-        launcher.start("sim", ["sim", "--rate", rate, "--expect", expect])
+        launcher.start("sim", source_argv)
         res = launcher.supervise(progress, timeout=args.timeout)
         wall = time.monotonic() - t0
     finally:

@@ -39,6 +39,7 @@ class EvaluatorNode:
         self.pso_fired = 0
         self.pso_iterations = 0
         self.resamples = 0
+        self.particles_seen = 0
         self.done = False
         self.last_t = 0.0
 
@@ -62,6 +63,7 @@ class EvaluatorNode:
             self.pso_fired += int(st.get("pso_iterations", 0) > 0)
             self.pso_iterations += int(st.get("pso_iterations", 0))
             self.resamples += int(msg["resampled"])
+            self.particles_seen += 1
         elif topic == "end":
             self.end = msg
         return self._advance()
@@ -87,7 +89,8 @@ class EvaluatorNode:
             out.append(("metrics", self._metrics(self.maps.pop(self.next_scan), self.scan_pose.pop(self.next_scan))))
             self.next_scan += 1
         e = self.end
-        if e is not None and self.next_step > e["step"] and self.next_scan >= e["scans"]:
+        complete = e is not None and self.next_step > e["step"] and self.next_scan >= e["scans"]
+        if complete and self.particles_seen >= e["scans"]:  # every input counted: no race with the last ones
             self.done = True
             out.append(("summary", {"summary": self.summary()}))
         return out
