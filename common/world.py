@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+SHIPPED = ("default", "small")
+
 
 @dataclass(frozen=True)
 class World:
@@ -41,14 +43,16 @@ def _from_arrays(name: str, lm, wp) -> World:
 
 
 def load_world(source: str) -> World:
-    """``default``, a Bailey ``.mat`` file, or a JSON file with ``landmarks`` and ``waypoints``."""
-    if source == "default":
-        text = (resources.files("swarmslam.common.worlds") / "default.json").read_text()
-        d = json.loads(text)
-        return _from_arrays("default", d["landmarks"], d["waypoints"])
+    """A shipped world by name (``default``, ``small``), a Bailey ``.mat`` file, or a JSON file
+    with ``landmarks`` and ``waypoints``."""
+    if source in SHIPPED:
+        d = json.loads((resources.files("swarmslam.common.worlds") / f"{source}.json").read_text())
+        return _from_arrays(source, d["landmarks"], d["waypoints"])
     path = Path(source)
     if not path.exists():
-        raise FileNotFoundError(f"world file {source!r} not found: give a .mat or .json path, or 'default'")
+        raise FileNotFoundError(
+            f"world file {source!r} not found: give a .mat or .json path, or one of {', '.join(SHIPPED)}"
+        )
     if path.suffix == ".mat":
         from scipy.io import loadmat
 

@@ -22,17 +22,9 @@ def bailey_mat() -> Path:
 
 
 @pytest.fixture
-def small_world(tmp_path: Path) -> Path:
-    """A small loop world (about 50 x 35 m, 9 landmarks, 1737 steps a lap) for short end-to-end runs."""
-    import json
-
-    world = {
-        "landmarks": [[12, -8], [30, -7], [48, 2], [50, 22], [34, 34], [14, 36], [-6, 26], [-8, 6], [20, 14]],
-        "waypoints": [[20, 0], [40, 2], [46, 18], [34, 30], [12, 30], [-2, 18], [0, 4]],
-    }
-    p = tmp_path / "small.json"
-    p.write_text(json.dumps(world))
-    return p
+def small_world() -> str:
+    """The shipped small loop world (about 50 x 35 m, 9 landmarks, 1737 steps a lap)."""
+    return "small"
 
 
 def short_config(

@@ -78,12 +78,42 @@ def test_garbage_and_hostile_lengths_are_rejected():
         messages.decode("nope", codec.pack({"seq": 0}))
 
 
+def _never_crashes(data: bytes) -> None:
+    for topic in messages.SCHEMAS:
+        with contextlib.suppress(MessageError):
+            messages.decode(topic, data)
+
+
+# msgpack-shaped garbage reaches the schema checks; plain random bytes mostly stop at msgpack
+hostile = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=8)
+    | st.binary(max_size=64),
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=8), c, max_size=6),
+    max_leaves=12,
+)
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=512))
 def test_random_bytes_never_crash_the_decoder(data):
-    for topic in ("control", "scan", "particles", "map_prior"):
-        with contextlib.suppress(MessageError):
-            messages.decode(topic, data)
+    _never_crashes(data)
+
+
+@settings(max_examples=300, deadline=None)
+@given(hostile)
+def test_hostile_msgpack_never_crashes_the_decoder(obj):
+    _never_crashes(msgpack.packb(obj))
+
+
+@pytest.mark.slow
+@settings(max_examples=10_000, deadline=None)
+@given(st.binary(max_size=2048) | hostile.map(msgpack.packb))
+def test_fuzz_10000_cases_per_decoder(data):
+    _never_crashes(data)
 
 
 @settings(max_examples=200, deadline=None)
