@@ -268,6 +268,7 @@ def serve_source(
                 while scans - 1 - done_scan["k"] > window and not svc.stop.is_set():
                     if any(alive.get(s) is False for s in expect):
                         lost = [s for s in expect if alive.get(s) is False]
+                        log.error("%s: service lost: %s; stopping", svc.name, ", ".join(lost))
                         svc.status("failed", f"service lost: {lost}")
                         return 1
                     drain(True)

@@ -26,7 +26,15 @@ def add_bus_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--mode", choices=["peer", "client", "router"], default="peer", help="Zenoh session mode (default peer)"
     )
+    g.add_argument(
+        "--lease-ms",
+        type=int,
+        metavar="MS",
+        help="link lease: a peer that vanishes silently (a cut link) is declared gone after this long "
+        "(Zenoh's default 10000)",
+    )
 
 
 def open_bus(args: argparse.Namespace, run_id: str, service: str, lossy: bool = False) -> Bus:
-    return Bus(run_id, service, connect=args.connect, listen=args.listen, mode=args.mode, lossy=lossy)
+    extra = {"transport/link/tx/lease": args.lease_ms} if getattr(args, "lease_ms", None) else None
+    return Bus(run_id, service, connect=args.connect, listen=args.listen, mode=args.mode, lossy=lossy, extra=extra)

@@ -21,6 +21,7 @@ COMMANDS = [
     "diff",
     "info",
     "monitor",
+    "router",
 ]
 
 

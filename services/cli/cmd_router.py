@@ -1,0 +1,51 @@
+"""``swarmslam router``: a Zenoh router (router mode of the Zenoh library) for hosts without zenohd."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from typing import Any
+
+from swarmslam.common.bus import make_config
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "router",
+        help="run a Zenoh router that joins services on several hosts",
+        description="Run a Zenoh router in this process until SIGINT/SIGTERM. Services on other hosts connect to it "
+        "with --mode client --connect tcp/<this host's address>:<port>. It listens on loopback only unless --listen "
+        "names another address.",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on (repeatable); default tcp/127.0.0.1:7447",
+    )
+    p.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", help="another router to join (repeatable)"
+    )
+    p.add_argument(
+        "--lease-ms",
+        type=int,
+        metavar="MS",
+        help="link lease: a host that vanishes silently is declared gone after this long (Zenoh default 10000)",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    extra = {"transport/link/tx/lease": args.lease_ms} if args.lease_ms else None
+    conf = make_config(args.connect, args.listen or ["tcp/127.0.0.1:7447"], mode="router", extra=extra)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with zenoh.open(conf):
+        print(f"swarmslam router listening on {', '.join(args.listen or ['tcp/127.0.0.1:7447'])}", flush=True)
+        stop.wait()
+    return 0
