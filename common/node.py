@@ -25,6 +25,10 @@ class Node(Protocol):
     def handle(self, topic: str, msg: dict[str, Any]) -> list[Output]: ...
 
 
+class InputError(ValueError):
+    """An input that is well formed but inconsistent with the run (wrong size, unknown id, stale)."""
+
+
 class SequenceError(ValueError):
     """A duplicated or out-of-order sequence number (rejected) or a gap (messages lost)."""
 
@@ -37,15 +41,24 @@ class SequenceTracker:
         self.received: dict[str, int] = {}
         self.lost: dict[str, int] = {}
 
-    def check(self, topic: str, seq: int) -> None:
-        """Raise SequenceError for a repeat; record a gap as lost and accept the message."""
+    def peek(self, topic: str, seq: int) -> None:
+        """Raise SequenceError if ``seq`` repeats or precedes an accepted message."""
         want = self.next.get(topic, 0)
         if seq < want:
             raise SequenceError(f"sequence {seq} repeated or out of order (expected {want})")
+
+    def commit(self, topic: str, seq: int) -> None:
+        """Accept ``seq``: a gap before it counts as lost messages."""
+        want = self.next.get(topic, 0)
         if seq > want:
             self.lost[topic] = self.lost.get(topic, 0) + seq - want
         self.next[topic] = seq + 1
         self.received[topic] = self.received.get(topic, 0) + 1
+
+    def check(self, topic: str, seq: int) -> None:
+        """``peek`` then ``commit``."""
+        self.peek(topic, seq)
+        self.commit(topic, seq)
 
 
 class Stamper:

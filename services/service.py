@@ -21,7 +21,7 @@ from typing import Any
 from swarmslam.common import messages
 from swarmslam.common.bus import Bus
 from swarmslam.common.messages import MessageError
-from swarmslam.common.node import SequenceError, SequenceTracker, Stamper
+from swarmslam.common.node import InputError, SequenceError, SequenceTracker, Stamper
 
 log = logging.getLogger("swarmslam.service")
 
@@ -102,15 +102,21 @@ class Service:
             self.scan = max(self.scan, payload["scan"])
         return msg
 
-    def receive(self, topic: str, data: bytes) -> dict[str, Any] | None:
-        """Decode, validate and sequence-check one sample; None (counted, logged) if rejected."""
+    def receive(self, topic: str, data: bytes, commit: bool = True) -> dict[str, Any] | None:
+        """Decode, validate and sequence-check one sample; None (counted, logged) if rejected.
+
+        With ``commit=False`` the sequence number is only checked; the caller commits it once the
+        node has accepted the message, so a rejected message never takes a valid one's number.
+        """
         st = schema_topic(topic)
         try:
             msg = messages.decode(st, data)
-            self.c.seq.check(topic, msg["seq"])
+            self.c.seq.peek(topic, msg["seq"])
         except (MessageError, SequenceError) as exc:
             self.c.reject(topic, str(exc))
             return None
+        if commit:
+            self.c.seq.commit(topic, msg["seq"])
         return msg
 
 
@@ -134,14 +140,15 @@ def serve_node(node: Any, bus: Bus, idle_timeout: float | None = None) -> int:
                     return 1
                 continue
             last_input = time.monotonic()
-            msg = svc.receive(topic, data)
+            msg = svc.receive(topic, data, commit=False)
             if msg is None:
                 continue
             try:
                 outs = node.handle(schema_topic(topic), msg)
-            except ValueError as exc:  # nodes raise ValueError subclasses for inconsistent input
+            except InputError as exc:  # well formed but inconsistent with the run
                 svc.c.reject(topic, str(exc))
                 continue
+            svc.c.seq.commit(topic, msg["seq"])
             for t, payload in outs:
                 svc.publish(t, payload)
             if svc.c.seq.lost:

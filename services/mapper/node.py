@@ -13,13 +13,10 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common.config import RunConfig
-from swarmslam.common.node import Output
+from swarmslam.common.models import gate_threshold
+from swarmslam.common.node import InputError, Output
 from swarmslam.services.mapper.adapt_r import make_adapter
-from swarmslam.services.mapper.step import LandmarkMaps
-
-
-class InputError(ValueError):
-    """An input that is well formed but inconsistent with the run."""
+from swarmslam.services.mapper.step import LandmarkMaps, gated_columns, select_columns
 
 
 class MapperNode:
@@ -31,6 +28,7 @@ class MapperNode:
         self.cfg = cfg
         self.maps: LandmarkMaps | None = None
         self.adapter = make_adapter(cfg.filter.adapt_r, cfg.scenario.r_filter(), cfg.filter)
+        self.gate = gate_threshold(cfg.filter.gate_probability)
         self.scans: dict[int, dict[str, Any]] = {}
         self.particles: dict[int, dict[str, Any]] = {}
         self.k = 0
@@ -50,13 +48,17 @@ class MapperNode:
                 if self.cfg.filter.known_map:
                     self.maps.add_known(msg["ids"], msg["landmarks"])
         elif topic == "scan":
-            if msg["scan"] < self.k:
-                raise InputError(f"scan {msg['scan']} already processed")
+            if msg["scan"] < self.k or msg["scan"] in self.scans:
+                raise InputError(f"scan {msg['scan']} is a repeat (already processed or buffered)")
             self.scans[msg["scan"]] = msg
         elif topic == "particles":
             m = msg["poses"].shape[0]
             if m != self.cfg.filter.particles:
                 raise InputError(f"particles message has {m} particles, this mapper runs {self.cfg.filter.particles}")
+            if msg["scan"] < self.k or msg["scan"] in self.particles:
+                raise InputError(f"particles for scan {msg['scan']} are a repeat (already processed or buffered)")
+            if np.any(msg["ancestors"] < 0) or np.any(msg["ancestors"] >= m):
+                raise InputError("particles message has ancestor indices out of range")
             self.particles[msg["scan"]] = msg
         elif topic == "end":
             self.total_scans = msg["scans"]
@@ -101,20 +103,25 @@ class MapperNode:
     def _update(self, scan: dict[str, Any], p: dict[str, Any]) -> dict[str, Any]:
         maps = self.maps
         assert maps is not None
-        if p["step"] != scan["step"]:
-            raise InputError(f"particles {p['scan']} are for step {p['step']}, scan is at {scan['step']}")
+        if p["step"] != scan["step"]:  # both passed their checks on receipt: the run is broken
+            raise RuntimeError(f"particles {p['scan']} are for step {p['step']}, scan is at {scan['step']}")
         r = self.adapter.r.copy()
         known, new = maps.split(scan["ids"])
         w = np.exp(p["logw"])
         stats: dict[str, Any] = {"reobserved": int(len(known)), "new": int(len(new)), "landmarks": maps.size}
         if len(known):
             kid = scan["ids"][known]
-            upd = maps.update(kid, p["poses"], scan["z"][known], r)
-            set_context = getattr(self.adapter, "set_context", None)
-            if set_context is not None:  # rules that pair a landmark's innovations across scans (anfis_r)
-                set_context(scan["scan"], kid, self.w_prior)
-            _, astats = self.adapter.update(upd, w)
-            stats.update(astats)
+            upd = maps.update(kid, p["poses"], scan["z"][known], r, self.gate)
+            if upd.fused is not None:  # outliers are not fused, nor fed to the R adaptation
+                cols, counts = gated_columns(upd, w)
+                stats.update(counts)
+                kid, upd = kid[cols], select_columns(upd, cols)
+            if len(kid):
+                set_context = getattr(self.adapter, "set_context", None)
+                if set_context is not None:  # rules that pair a landmark's innovations across scans (anfis_r)
+                    set_context(scan["scan"], kid, self.w_prior)
+                _, astats = self.adapter.update(upd, w)
+                stats.update(astats)
         if len(new):
             maps.add_observed(scan["ids"][new], p["poses"], scan["z"][new], r)
         stats["landmarks"] = maps.size

@@ -11,13 +11,9 @@ from typing import Any
 
 from swarmslam.common.config import RunConfig
 from swarmslam.common.models import MotionModel
-from swarmslam.common.node import Output
+from swarmslam.common.node import InputError, Output
 from swarmslam.services.pose_filter.likelihood import ScanObservation
 from swarmslam.services.pose_filter.step import PoseFilter, pose_estimate
-
-
-class InputError(ValueError):
-    """An input that is well formed but inconsistent with the run (wrong size, unknown id)."""
 
 
 class PoseFilterNode:
@@ -42,18 +38,21 @@ class PoseFilterNode:
     def handle(self, topic: str, msg: dict[str, Any]) -> list[Output]:
         if topic == "world":
             if self.pf is None:
+                if msg["motion_model"] not in ("bicycle", "unicycle") or msg["wheelbase"] <= 0:
+                    raise InputError(f"world names an unknown motion model {msg['motion_model']!r} or a bad wheelbase")
                 motion = MotionModel(msg["motion_model"], msg["wheelbase"])
                 self.pf = PoseFilter(self.cfg.filter, self.cfg.scenario, self.cfg.seed, msg["start_pose"], motion)
         elif topic == "control":
-            if msg["step"] < self.next_step:
-                raise InputError(f"control for step {msg['step']} already processed")
+            _accept(self.controls, msg["step"], self.next_step, "control for step")
             self.controls[msg["step"]] = msg
         elif topic == "scan":
+            _accept(self.scans, msg["scan"], self.pf.scans if self.pf else 0, "scan")
             self.scans[msg["scan"]] = msg
         elif topic == "map_prior":
             m = msg["mean"].shape[0]
             if m != self.cfg.filter.particles:
                 raise InputError(f"map prior has {m} particles, this pose filter runs {self.cfg.filter.particles}")
+            _accept(self.priors, msg["scan"], self.pf.scans if self.pf else 0, "map prior for scan")
             self.priors[msg["scan"]] = msg
         return self._advance()
 
@@ -90,15 +89,16 @@ class PoseFilterNode:
     def _scan(self, c: dict[str, Any], scan: dict[str, Any], prior: dict[str, Any]) -> list[Output]:
         pf = self.pf
         assert pf is not None
+        # inputs that passed every check on receipt but disagree with each other: the run is broken
         if scan["step"] != c["step"]:
-            raise InputError(f"scan {scan['scan']} is at step {scan['step']}, the control flagged step {c['step']}")
+            raise RuntimeError(f"scan {scan['scan']} is at step {scan['step']}, the control flagged step {c['step']}")
         if prior["step"] != scan["step"]:
-            raise InputError(f"map prior {prior['scan']} is for step {prior['step']}, scan is at {scan['step']}")
+            raise RuntimeError(f"map prior {prior['scan']} is for step {prior['step']}, scan is at {scan['step']}")
         index = {int(i): j for j, i in enumerate(scan["ids"])}
         try:
             rows = [index[int(i)] for i in prior["ids"]]
         except KeyError as exc:
-            raise InputError(f"map prior {prior['scan']} names landmark {exc} that the scan does not hold") from None
+            raise RuntimeError(f"map prior {prior['scan']} names landmark {exc} that the scan does not hold") from None
         obs = ScanObservation(scan["z"][rows], prior["mean"], prior["cov"], prior["r"])
         res = pf.update(obs, n_new=len(scan["ids"]) - len(rows))
         est = pose_estimate(res.poses, res.logw)
@@ -114,3 +114,9 @@ class PoseFilterNode:
             "stats": res.stats,
         }
         return [("particles", particles), self._pose(c, est)]
+
+
+def _accept(buffer: dict[int, Any], index: int, done_below: int, what: str) -> None:
+    """Reject an input whose number was already processed or is already waiting."""
+    if index < done_below or index in buffer:
+        raise InputError(f"{what} {index} is a repeat (already processed or buffered)")

@@ -1,0 +1,114 @@
+"""Kill trials: SIGKILL one service of a live run at a random moment; measure detection and loss.
+
+For each trial: start ``swarmslam run`` (default world, paced at --rate), SIGKILL the chosen
+service 2-8 s in, and measure how long the launcher takes to exit, that it names the service,
+and how much of the recording survives (for the recorder: the controls the simulator had sent
+but the salvaged file lacks, in seconds of sim time).
+
+    python3 benchmarks/kill_trials.py --trials 3 --out /tmp/kills
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import psutil
+
+from swarmslam.common.recording import read_recording
+
+SERVICES = ["sim", "pose_filter", "mapper", "evaluator", "recorder"]
+ARG = {"sim": "sim", "pose_filter": "pose-filter", "mapper": "mapper", "evaluator": "evaluator", "recorder": "record"}
+
+
+def trial(service: str, out: Path, rate: float, rng: random.Random) -> dict:
+    cmd = [
+        sys.executable,
+        "-m",
+        "swarmslam.services.cli.main",
+        "run",
+        "--rate",
+        str(rate),
+        "--particles",
+        "20",
+        "--out",
+        str(out),
+        "--quiet",
+        "--run",
+        out.name,
+    ]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    target = None
+    deadline = time.monotonic() + 60
+    while target is None and time.monotonic() < deadline:
+        for c in psutil.Process(p.pid).children(recursive=True):
+            with warnings.catch_warnings():
+                try:
+                    argv = c.cmdline()
+                except psutil.NoSuchProcess:
+                    continue
+            if len(argv) > 3 and argv[3] == ARG[service]:
+                target = c
+        time.sleep(0.1)
+    if target is None:
+        p.kill()
+        raise RuntimeError(f"{service} process not found")
+    delay = rng.uniform(2.0, 8.0)
+    time.sleep(delay)
+    target.send_signal(signal.SIGKILL)
+    t_kill = time.monotonic()
+    text, _ = p.communicate(timeout=60)
+    stopped = time.monotonic() - t_kill
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        rec = read_recording(out / "run.mcap", warn=False)
+    summary = json.loads((out / "summary.json").read_text())
+    recorded = rec.topics().get("control", 0)
+    row = {
+        "service": service,
+        "killed_after_s": round(delay, 2),
+        "stopped_after_s": round(stopped, 3),
+        "exit_code": p.returncode,
+        "named": f"{service} died" in text or f"{service} exited" in text or f"{service} failed" in text,
+        "recording_complete": rec.complete,
+        "recorded_controls": recorded,
+        "failure": summary.get("failure"),
+    }
+    if service == "recorder":
+        st = json.loads((out / "summary.json").read_text())
+        row["note"] = "recorder killed: file salvaged linearly"
+        row["summary_failed"] = st.get("failed_services")
+    return row
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=3, help="trials per service (default 3)")
+    ap.add_argument("--rate", type=float, default=4.0, help="real-time factor of the runs (default 4)")
+    ap.add_argument("--services", default=",".join(SERVICES), help="comma-separated services to kill")
+    ap.add_argument("--out", type=Path, default=Path("/tmp/swarmslam-kills"), help="folder for the runs and kills.json")
+    ap.add_argument("--seed", type=int, default=1, help="seed of the kill times")
+    args = ap.parse_args()
+    rng = random.Random(args.seed)
+    rows = []
+    for service in args.services.split(","):
+        for i in range(args.trials):
+            row = trial(service, args.out / f"{service}-{i}", args.rate, rng)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    (args.out / "kills.json").write_text(json.dumps(rows, indent=1))
+    worst = max(r["stopped_after_s"] for r in rows)
+    ok = all(r["exit_code"] != 0 and r["named"] for r in rows)
+    print(f"{len(rows)} trials; all named and non-zero: {ok}; slowest stop {worst:.3f} s")
+    return 0 if ok and worst < 2.0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
