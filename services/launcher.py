@@ -111,13 +111,17 @@ class Launcher:
         self.hub.watch_alive(self._on_alive)
         self.hub.subscribe(["status/*", "summary"])
         self.logs: dict[str, Path] = {}
+        self.best_effort: set[str] = set()
 
     def _on_alive(self, name: str, up: bool) -> None:
         self.alive[name] = up
         if not up:
             self.events.put(("lost", name))
 
-    def start(self, name: str, argv: list[str]) -> None:
+    def start(self, name: str, argv: list[str], best_effort: bool = False) -> None:
+        """Start ``swarmslam <argv>`` as service ``name``; a best-effort one (the monitor) may fail alone."""
+        if best_effort:
+            self.best_effort.add(name)
         cmd = [
             sys.executable,
             "-m",
@@ -168,6 +172,9 @@ class Launcher:
                 st = self.statuses.get(name, {})
                 if kind == "lost" and st.get("state") in ("done", "stopped"):
                     continue
+                if name in self.best_effort and name in self.procs:
+                    log.warning("launcher: best-effort service %s %s; the run goes on", name, kind)
+                    continue
                 if name not in failed and name in self.procs:
                     failed.append(name)
                     reason = reason or (
@@ -175,7 +182,7 @@ class Launcher:
                     )
             for name, p in self.procs.items():
                 rc = p.poll()
-                if rc is not None and rc != 0 and name not in failed:
+                if rc is not None and rc != 0 and name not in failed and name not in self.best_effort:
                     failed.append(name)
                     reason = reason or f"{name} exited with code {rc}"
             if failed:

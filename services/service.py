@@ -121,7 +121,11 @@ class Service:
 
 
 def serve_node(node: Any, bus: Bus, idle_timeout: float | None = None) -> int:
-    """Run a consuming node until it finishes or is stopped; return the process exit code."""
+    """Run a consuming node until it finishes or is stopped; return the process exit code.
+
+    On a lossless bus a sequence gap fails the service (a lost message is a broken run); on a
+    lossy one (the monitor) gaps are only counted and reported in the statuses.
+    """
     svc = Service(bus, node.name)
     svc.install_signals()
     bus.subscribe(node.inputs)
@@ -151,7 +155,7 @@ def serve_node(node: Any, bus: Bus, idle_timeout: float | None = None) -> int:
             svc.c.seq.commit(topic, msg["seq"])
             for t, payload in outs:
                 svc.publish(t, payload)
-            if svc.c.seq.lost:
+            if svc.c.seq.lost and not getattr(bus, "lossy", False):
                 detail = f"lost messages: {svc.c.seq.lost}"
                 log.error("%s: %s", node.name, detail)
                 svc.status("failed", detail)
@@ -188,7 +192,9 @@ def sim_batches(node: Any, svc: Service) -> Iterator[Batch]:
         yield enc(node.step())
 
 
-def serve_sim(node: Any, bus: Bus, expect: list[str], rate: float = 0.0, window: int = 20, ready_timeout: float = 60.0) -> int:
+def serve_sim(
+    node: Any, bus: Bus, expect: list[str], rate: float = 0.0, window: int = 20, ready_timeout: float = 60.0
+) -> int:
     """Run the simulator as the run's source (see :func:`serve_source`)."""
     svc = Service(bus, "sim")
     return serve_source(svc, sim_batches(node, svc), expect, rate, window, ready_timeout)

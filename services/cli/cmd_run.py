@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, run_id=default_run_id(cfg))
     out = Path(args.out) if args.out else Path("recordings") / cfg.run_id
     rate = "max" if args.rate == 0 else str(args.rate)
-    return launch(cfg, out, ["sim", "--rate", rate, "--expect", CONSUMERS], args)
+    return launch(cfg, out, ["sim", "--rate", rate], args)
 
 
 def launch(cfg, out: Path, source_argv: list[str], args: argparse.Namespace) -> int:
