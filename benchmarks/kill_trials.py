@@ -1,7 +1,7 @@
 """Kill trials: SIGKILL one service of a live run at a random moment; measure detection and loss.
 
 For each trial: start ``swarmslam run`` (default world, paced at --rate), SIGKILL the chosen
-service 2-8 s in, and measure how long the launcher takes to exit, that it names the service,
+service 1-6 s after data starts flowing, and measure how long the launcher takes to exit, that it names the service,
 and how much of the recording survives (for the recorder: the controls the simulator had sent
 but the salvaged file lacks, in seconds of sim time).
 
@@ -60,7 +60,10 @@ def trial(service: str, out: Path, rate: float, rng: random.Random) -> dict:
     if target is None:
         p.kill()
         raise RuntimeError(f"{service} process not found")
-    delay = rng.uniform(2.0, 8.0)
+    mcap = out / "run.mcap"
+    while time.monotonic() < deadline and not (mcap.exists() and mcap.stat().st_size > 50_000):
+        time.sleep(0.05)  # the run is under way once the recorder has flushed data
+    delay = rng.uniform(1.0, 6.0)
     time.sleep(delay)
     target.send_signal(signal.SIGKILL)
     t_kill = time.monotonic()
