@@ -38,9 +38,10 @@ def make_config(
     listen: Iterable[str] = (),
     mode: str = "peer",
     extra: dict[str, Any] | None = None,
+    base: zenoh.Config | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config with multicast scouting off and loopback-only listening by default."""
-    conf = zenoh.Config()
+    """A Zenoh config (from ``base`` if given) with multicast scouting off and loopback-only listening by default."""
+    conf = base if base is not None else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     if mode != "client":  # clients only connect; peers and routers listen, on loopback by default

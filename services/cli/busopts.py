@@ -34,7 +34,41 @@ def add_bus_options(p: argparse.ArgumentParser) -> None:
         "(Zenoh's default 10000)",
     )
 
+    add_tls_options(g)
+
+
+def add_tls_options(g) -> None:
+    g.add_argument(
+        "--tls-ca", metavar="PEM", help="CA certificate that signs every peer's certificate (use tls/ endpoints)"
+    )
+    g.add_argument("--tls-cert", metavar="PEM", help="this service's certificate, for mutual TLS")
+    g.add_argument(
+        "--tls-key", metavar="PEM", help="this service's private key, for mutual TLS (never logged or recorded)"
+    )
+
+
+def bus_extra(args: argparse.Namespace) -> dict:
+    """Zenoh config entries from the lease and TLS options (paths only: key material stays in files)."""
+    extra: dict = {}
+    if getattr(args, "lease_ms", None):
+        extra["transport/link/tx/lease"] = args.lease_ms
+    if getattr(args, "tls_ca", None):
+        extra["transport/link/tls/root_ca_certificate"] = args.tls_ca
+    if getattr(args, "tls_cert", None) or getattr(args, "tls_key", None):
+        if not (args.tls_cert and args.tls_key and args.tls_ca):
+            raise ValueError("mutual TLS needs --tls-ca, --tls-cert and --tls-key together")
+        extra.update(
+            {
+                "transport/link/tls/enable_mtls": True,
+                "transport/link/tls/listen_certificate": args.tls_cert,
+                "transport/link/tls/listen_private_key": args.tls_key,
+                "transport/link/tls/connect_certificate": args.tls_cert,
+                "transport/link/tls/connect_private_key": args.tls_key,
+            }
+        )
+    return extra
+
 
 def open_bus(args: argparse.Namespace, run_id: str, service: str, lossy: bool = False) -> Bus:
-    extra = {"transport/link/tx/lease": args.lease_ms} if getattr(args, "lease_ms", None) else None
+    extra = bus_extra(args) or None
     return Bus(run_id, service, connect=args.connect, listen=args.listen, mode=args.mode, lossy=lossy, extra=extra)

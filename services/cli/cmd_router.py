@@ -8,6 +8,7 @@ import threading
 from typing import Any
 
 from swarmslam.common.bus import make_config
+from swarmslam.services.cli.busopts import add_tls_options, bus_extra
 
 
 def register(sub: Any) -> None:
@@ -34,14 +35,23 @@ def register(sub: Any) -> None:
         metavar="MS",
         help="link lease: a host that vanishes silently is declared gone after this long (Zenoh default 10000)",
     )
+    p.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="a Zenoh JSON5 configuration to start from, e.g. with an access_control section; the options "
+        "above are applied on top",
+    )
+    add_tls_options(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    extra = {"transport/link/tx/lease": args.lease_ms} if args.lease_ms else None
-    conf = make_config(args.connect, args.listen or ["tcp/127.0.0.1:7447"], mode="router", extra=extra)
+    base = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else None
+    conf = make_config(
+        args.connect, args.listen or ["tcp/127.0.0.1:7447"], mode="router", extra=bus_extra(args), base=base
+    )
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -20,19 +20,44 @@ COMMANDS = [
     "reprocess",
     "diff",
     "info",
+    "import",
     "monitor",
     "router",
+    "experiment",
+    "report",
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Subcommands registered by a module whose name differs from the command's.
+OWNER = {
+    "sim": "services",
+    "pose-filter": "services",
+    "mapper": "services",
+    "evaluator": "services",
+    "record": "services",
+    "replay-source": "replay",
+}
+
+
+def _modules_for(argv: list[str] | None) -> list[str]:
+    """Only the module that owns the command named in ``argv`` (fast service start-up); all for help."""
+    args = sys.argv[1:] if argv is None else argv
+    command = next((a for a in args if not a.startswith("-")), None)
+    if command is None:
+        return COMMANDS
+    owner = OWNER.get(command, command)
+    return [owner] if owner in COMMANDS else COMMANDS
+
+
+def build_parser(argv: list[str] | None = None, all_commands: bool = True) -> argparse.ArgumentParser:
+    """The CLI parser; with ``all_commands=False`` only the command named in ``argv`` is imported."""
     p = argparse.ArgumentParser(
         prog="swarmslam",
         description="Neuro-Fuzzy Multi Swarm FastSLAM: a distributed Zenoh pipeline with MCAP record and replay.",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:
+    for name in COMMANDS if all_commands else _modules_for(argv):
         try:
             mod = importlib.import_module(f"swarmslam.services.cli.cmd_{name}")
         except ModuleNotFoundError as exc:
@@ -44,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv, all_commands=False).parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
@@ -56,6 +81,11 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
         print(f"swarmslam {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:
+        if type(exc).__name__ != "ZError":  # zenoh's own errors (bad config, unreachable endpoint)
+            raise
+        print(f"swarmslam {args.command}: zenoh error: {exc}", file=sys.stderr)
         return 1
 
 
