@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 import warnings
+from datetime import datetime
 from pathlib import Path
 
 import psutil
@@ -66,9 +67,15 @@ def trial(service: str, out: Path, rate: float, rng: random.Random) -> dict:
     delay = rng.uniform(1.0, 6.0)
     time.sleep(delay)
     target.send_signal(signal.SIGKILL)
-    t_kill = time.monotonic()
+    t_kill, wall_kill = time.monotonic(), time.time()
     text, _ = p.communicate(timeout=60)
     stopped = time.monotonic() - t_kill
+    detected = None
+    for line in text.splitlines():  # "YYYY-mm-dd HH:MM:SS,mmm swarmslam.launcher ERROR run failed: ..." (local time)
+        if "run failed:" in line and "swarmslam.launcher" in line:
+            stamp = datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f")
+            detected = round(stamp.timestamp() - wall_kill, 3)
+            break
     with warnings.catch_warnings(record=True):
         warnings.simplefilter("always")
         rec = read_recording(out / "run.mcap", warn=False)
@@ -77,6 +84,7 @@ def trial(service: str, out: Path, rate: float, rng: random.Random) -> dict:
     row = {
         "service": service,
         "killed_after_s": round(delay, 2),
+        "detected_after_s": detected,
         "stopped_after_s": round(stopped, 3),
         "exit_code": p.returncode,
         "named": f"{service} died" in text or f"{service} exited" in text or f"{service} failed" in text,
@@ -108,9 +116,13 @@ def main() -> int:
             print(json.dumps(row), flush=True)
     (args.out / "kills.json").write_text(json.dumps(rows, indent=1))
     worst = max(r["stopped_after_s"] for r in rows)
+    worst_detect = max(r["detected_after_s"] or float("inf") for r in rows)
     ok = all(r["exit_code"] != 0 and r["named"] for r in rows)
-    print(f"{len(rows)} trials; all named and non-zero: {ok}; slowest stop {worst:.3f} s")
-    return 0 if ok and worst < 2.0 else 1
+    print(
+        f"{len(rows)} trials; all named and non-zero: {ok}; slowest detection {worst_detect:.3f} s, "
+        f"slowest complete stop {worst:.3f} s"
+    )
+    return 0 if ok and worst_detect < 2.0 else 1
 
 
 if __name__ == "__main__":

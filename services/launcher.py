@@ -49,6 +49,9 @@ PUBLISHERS = {
 }
 
 
+BEST_EFFORT_GRACE_S = 15.0
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -189,13 +192,33 @@ class Launcher:
                 log.error("run failed: %s; stopping the other services", reason)
                 self.stop_all(exclude=failed)
                 return RunResult(1, self.summary, failed, reason)
-            if all(p.poll() is not None for p in self.procs.values()):
+            essential = [p for n, p in self.procs.items() if n not in self.best_effort]
+            if all(p.poll() is not None for p in essential):
                 self._drain_bus()
+                self._finish_best_effort()
                 return RunResult(0, self.summary)
             if timeout is not None and time.monotonic() - t0 > timeout:
                 self.stop_all()
                 return RunResult(1, self.summary, [], f"timed out after {timeout} s")
             time.sleep(0.05)
+
+    def _finish_best_effort(self, grace: float = BEST_EFFORT_GRACE_S) -> None:
+        """Give best-effort services (the monitor) ``grace`` seconds to finish, then stop them."""
+        deadline = time.monotonic() + grace
+        for name in sorted(self.best_effort):
+            p = self.procs.get(name)
+            if p is None:
+                continue
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("launcher: %s still busy %.0f s after the run; stopping it", name, grace)
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
 
     def stop_all(self, exclude: list[str] | None = None, grace: float = 5.0) -> None:
         """SIGTERM every running service (the recorder finishes its file), SIGKILL after ``grace``."""

@@ -6,6 +6,9 @@ import argparse
 
 from swarmslam.common.bus import Bus
 
+LOSSLESS_INBOX = 100_000  # bounded by the simulator's window in practice; full means back-pressure
+LOSSY_INBOX = 2_000  # a viewer wants the newest messages: a backlog older than this is dropped
+
 
 def add_bus_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("Zenoh")
@@ -71,4 +74,14 @@ def bus_extra(args: argparse.Namespace) -> dict:
 
 def open_bus(args: argparse.Namespace, run_id: str, service: str, lossy: bool = False) -> Bus:
     extra = bus_extra(args) or None
-    return Bus(run_id, service, connect=args.connect, listen=args.listen, mode=args.mode, lossy=lossy, extra=extra)
+    inbox = LOSSY_INBOX if lossy else LOSSLESS_INBOX
+    return Bus(
+        run_id,
+        service,
+        connect=args.connect,
+        listen=args.listen,
+        mode=args.mode,
+        lossy=lossy,
+        extra=extra,
+        inbox_size=inbox,
+    )

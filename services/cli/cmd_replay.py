@@ -130,8 +130,6 @@ def run(args: argparse.Namespace) -> int:
         rate,
         "--topics",
         args.topics,
-        "--expect",
-        CONSUMERS,
     ]
     return launch(cfg, out, source, args)
 

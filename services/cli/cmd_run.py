@@ -110,14 +110,16 @@ def launch(cfg, out: Path, source_argv: list[str], args: argparse.Namespace) -> 
         launcher.start("evaluator", ["evaluator"])
         launcher.start("mapper", ["mapper"])
         launcher.start("pose_filter", ["pose-filter"])
+        expect = CONSUMERS
         if args.viewer or args.save_rrd:
             mon = (
                 ["monitor"]
                 + (["--viewer"] if args.viewer else [])
                 + (["--save", args.save_rrd] if args.save_rrd else [])
             )
-            launcher.start("monitor", mon)
-        launcher.start("sim", source_argv)
+            launcher.start("monitor", mon, best_effort=True)
+            expect += ",monitor"  # the source waits for it, so the view starts at the first message
+        launcher.start("sim", [*source_argv, "--expect", expect])
         res = launcher.supervise(progress, timeout=args.timeout)
         wall = time.monotonic() - t0
     finally:
