@@ -245,7 +245,15 @@ class Launcher:
 def finish_summary(res: RunResult, launcher: Launcher, wall: float, source: str = "sim") -> dict[str, Any]:
     """The evaluator's summary plus wall time, real-time factor and the message accounting."""
     lost, rejected, per = account(launcher.statuses, source)
-    s = dict(res.summary)
+    cfg = launcher.cfg
+    s = {  # the run's identity even when the evaluator never got to its summary
+        "variant": cfg.filter.variant,
+        "particles": cfg.filter.particles,
+        "seed": cfg.seed,
+        "scenario": cfg.scenario.name,
+        "world": cfg.world,
+        **res.summary,
+    }
     sim_t = float(s.get("sim_time_s") or 0.0)
     s.update(
         {
