@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 COMMANDS = [
@@ -89,5 +90,18 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def _exit_fast(code: int) -> None:
+    """Leave without the interpreter's slow teardown of Zenoh and numpy threads.
+
+    Used when the launcher runs a service (``python -m swarmslam.services.cli.main``): every
+    service closes its session and files itself before returning, and a quick exit lets the
+    launcher stop a run within its deadline after a failure.
+    """
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _exit_fast(main())
