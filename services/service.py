@@ -26,6 +26,7 @@ from swarmslam.common.node import InputError, SequenceError, SequenceTracker, St
 log = logging.getLogger("swarmslam.service")
 
 PROGRESS_EVERY_S = 0.5
+LINGER_S = 120.0  # longest a finished service waits for the recorder to drain its messages
 
 
 def schema_topic(topic: str) -> str:
@@ -66,6 +67,19 @@ class Service:
         self.stop = threading.Event()
         self.scan = -1
         self._last_progress = 0.0
+        self.peers: dict[str, bool] = {}
+
+    def watch_peers(self) -> None:
+        """Track the run's liveliness tokens (call before publishing, so the history is in)."""
+        self.bus.watch_alive(lambda name, up: self.peers.__setitem__(name, up))
+
+    def linger(self, timeout: float = LINGER_S) -> None:
+        """Wait until the recorder (if one runs) has gone: it leaves only after it has every
+        service's 'done', so everything this service published has been drained to it. Leaving
+        earlier could discard messages still queued for a stalled recorder."""
+        deadline = time.monotonic() + timeout
+        while self.peers.get("recorder") and time.monotonic() < deadline and not self.stop.is_set():
+            time.sleep(0.02)
 
     def install_signals(self) -> None:
         def handler(signum: int, _frame: Any) -> None:
@@ -128,6 +142,9 @@ def serve_node(node: Any, bus: Bus, idle_timeout: float | None = None) -> int:
     """
     svc = Service(bus, node.name)
     svc.install_signals()
+    lossless = not getattr(bus, "lossy", False)
+    if lossless:
+        svc.watch_peers()
     bus.subscribe(node.inputs)
     bus.declare_alive()
     svc.status("ready")
@@ -166,6 +183,8 @@ def serve_node(node: Any, bus: Bus, idle_timeout: float | None = None) -> int:
             return 0
         svc.status("done")
         log.info("%s done: %s", node.name, svc.c.as_dict())
+        if lossless:
+            svc.linger()
         return 0
     except Exception as exc:
         log.exception("%s failed", node.name)
@@ -223,6 +242,7 @@ def serve_source(
     def on_alive(name: str, up: bool) -> None:
         with lock:
             alive[name] = up
+            svc.peers[name] = up
             lock.notify_all()
 
     flow = "metrics" if "evaluator" in expect else ("map" if "mapper" in expect else None)
@@ -290,6 +310,7 @@ def serve_source(
             svc.status("stopped", "stopped before the end of the run")
             return 0
         svc.status("done")
+        svc.linger()
         return 0
     except Exception as exc:
         log.exception("%s failed", svc.name)

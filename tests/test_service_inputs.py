@@ -37,6 +37,9 @@ class FakeBus:
     def declare_alive(self, name=None) -> None:
         pass
 
+    def watch_alive(self, on_change) -> None:
+        pass
+
 
 def _inputs(cfg, topics):
     return [(t, messages.encode(t, m)) for _, t, m in sim_source(cfg) if t in topics]
