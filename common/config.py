@@ -43,6 +43,15 @@ class Scenario:
     filter_sigma_b_deg: float | None = None
     filter_sigma_v: float | None = None
     filter_sigma_steer_deg: float | None = None
+    # Odometry noise per unit time, for wheeled robots driven by (v, omega) commands at irregular
+    # intervals (MRCLAM): displacement in m/√s and heading in deg/√s, so that the pose error of an
+    # interval dt has variance sigma² dt whatever the control rate. When both are set they replace
+    # sigma_v and sigma_steer_deg in the filter (see q_rate), applied only while a command is non-zero.
+    sigma_displacement: float | None = None
+    sigma_turn_deg: float | None = None
+    # Calibration of the commanded controls: the filter predicts with (speed_scale · u0, turn_scale · u1).
+    speed_scale: float = 1.0
+    turn_scale: float = 1.0
 
     def q_true(self) -> np.ndarray:
         """Control noise covariance of the simulator (V, steer)."""
@@ -57,6 +66,18 @@ class Scenario:
         sv = self.sigma_v if self.filter_sigma_v is None else self.filter_sigma_v
         sg = self.sigma_steer_deg if self.filter_sigma_steer_deg is None else self.filter_sigma_steer_deg
         return np.diag([sv**2, np.deg2rad(sg) ** 2])
+
+    def q_rate(self) -> np.ndarray | None:
+        """Control noise covariance per unit time, diag((m/√s)², (rad/√s)²), or None when not set.
+
+        For an interval dt the filter draws (v, omega) noise with covariance q_rate / dt, so the
+        displacement and heading errors it causes have variance q_rate · dt (random walk in √t).
+        """
+        if self.sigma_displacement is None and self.sigma_turn_deg is None:
+            return None
+        if self.sigma_displacement is None or self.sigma_turn_deg is None:
+            raise ValueError(f"scenario {self.name!r}: set both sigma_displacement and sigma_turn_deg, or neither")
+        return np.diag([self.sigma_displacement**2, np.deg2rad(self.sigma_turn_deg) ** 2])
 
     def r_filter(self) -> np.ndarray:
         """Initial measurement noise covariance of the filter."""

@@ -38,7 +38,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "r_true?": A("f8", 2, 2),
     },
     "control": {"step": I, "t": F, "dt": F, "u": A("f8", 2), "scan_follows": B, "last": B},
-    "truth": {"step": I, "t": F, "pose": A("f8", 3)},
+    # valid: absent or True for a simulator; an importer of real data sets it, False where the
+    # reference has no pose (a Vicon gap): the pose is then a placeholder and is not scored
+    "truth": {"step": I, "t": F, "pose": A("f8", 3), "valid?": B},
     "scan": {"scan": I, "step": I, "t": F, "ids": A("i8", "n"), "z": A("f8", "n", 2)},
     "end": {"step": I, "scans": I, "t": F},
     # mapper -> pose filter

@@ -141,6 +141,20 @@ def mahalanobis2(v: np.ndarray, s_inv: np.ndarray) -> np.ndarray:
     return np.einsum("...i,...ij,...j->...", v, s_inv, v)
 
 
+def gate_threshold(probability: float | None) -> float | None:
+    """The χ²₂ quantile that gates a range-bearing innovation, -2 ln(1 - p); None (no gate) for None.
+
+    A measurement whose squared Mahalanobis innovation vᵀ S⁻¹ v exceeds it is an outlier at level
+    1 - p (e.g. 13.82 for p = 0.999). Closed form: the χ² distribution with 2 degrees of freedom is
+    exponential with mean 2.
+    """
+    if probability is None:
+        return None
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"gate probability must be in (0, 1), got {probability}")
+    return float(-2.0 * np.log1p(-probability))
+
+
 def gauss_logpdf2(v: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Log-density of N(0, S) at v for stacks of 2-vectors (paper eq. 31, in log space)."""
     s_inv, det = inv2(s)

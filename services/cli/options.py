@@ -27,6 +27,22 @@ def rate_type(text: str) -> float:
     return v
 
 
+GATE_OFF = "off"
+
+
+def gate_type(text: str) -> float | str:
+    """'off' or a probability in (0, 1) for the chi-square measurement gate."""
+    if text == GATE_OFF:
+        return GATE_OFF
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--gate takes a probability such as 0.999, or 'off', not {text!r}") from None
+    if not 0.0 < v < 1.0:
+        raise argparse.ArgumentTypeError("--gate must be a probability strictly between 0 and 1 (or 'off')")
+    return v
+
+
 def add_run_options(p: argparse.ArgumentParser) -> None:
     """The options every filter-running command accepts (run, the single services, replay, reprocess)."""
     g = p.add_argument_group("run configuration")
@@ -65,6 +81,13 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         help="measurement covariance R: fixed, ANFIS-adapted, or covariance matching",
     )
     g.add_argument(
+        "--gate",
+        type=gate_type,
+        metavar="P|off",
+        help="chi-square gate on each measurement's innovation at probability P (e.g. 0.999): outliers are "
+        "neither fused nor fully weighted; 'off' fuses everything (the default unless the recording says otherwise)",
+    )
+    g.add_argument(
         "--known-map",
         action="store_true",
         default=None,
@@ -98,6 +121,7 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
     if args.loops is not None:
         sc = dataclasses.replace(sc, loops=args.loops)
     fc = base.filter
+    gate = getattr(args, "gate", None)
     overrides = {
         "particles": args.particles,
         "sampler": args.sampler,
@@ -107,17 +131,28 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
         "pso_threshold_quantile": args.pso_threshold,
         "adapt_r": args.adapt_r,
         "known_map": args.known_map,
+        "gate_probability": gate if isinstance(gate, float) else None,
     }
     if args.variant or any(v is not None for v in overrides.values()):
         keep = {
             k: getattr(fc, k)
-            for k in ("particles", "weighting", "swarms", "pso_max_iter", "pso_threshold_quantile", "known_map")
+            for k in (
+                "particles",
+                "weighting",
+                "swarms",
+                "pso_max_iter",
+                "pso_threshold_quantile",
+                "known_map",
+                "gate_probability",
+            )
         }
         variant = args.variant or fc.variant
         if not args.variant:  # keep the base's sampler and R rule unless a new variant is named
             keep.update(sampler=fc.sampler, adapt_r=fc.adapt_r)
         keep.update({k: v for k, v in overrides.items() if v is not None})
         fc = make_filter_config(variant, **keep)
+    if gate == GATE_OFF:
+        fc = dataclasses.replace(fc, gate_probability=None)
     return RunConfig(
         run_id=args.run_id or base.run_id,
         seed=base.seed if args.seed is None else args.seed,

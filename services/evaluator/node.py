@@ -3,6 +3,13 @@
 Everything it publishes is a function of the recorded inputs only (no wall clock), so replay
 reproduces it byte for byte; wall time and message counts are added to ``summary.json`` by the
 launcher, which sees them.
+
+Real data (an importer's truth stream carries ``valid``): steps whose truth is flagged invalid (a
+Vicon gap) are not scored, and a scan at such a step gets no ``metrics`` message (its map estimate
+still counts); the summary then adds ``steps_without_truth`` and the figures after a rigid
+alignment of the map (``step.aligned_errors``). With a measurement gate it adds
+``gated_measurements``, the sum of the mapper's per-scan ``gated`` counts. Simulated runs carry
+neither, and their summaries are unchanged.
 """
 
 from __future__ import annotations
@@ -13,7 +20,7 @@ import numpy as np
 
 from swarmslam.common.config import RunConfig
 from swarmslam.common.node import Output
-from swarmslam.services.evaluator.step import ErrorAccumulator, map_rmse, nees, pose_errors
+from swarmslam.services.evaluator.step import ErrorAccumulator, aligned_errors, map_rmse, nees, pose_errors
 
 
 class EvaluatorNode:
@@ -25,10 +32,14 @@ class EvaluatorNode:
         self.cfg = cfg
         self.truth_map: dict[int, np.ndarray] | None = None
         self.r_true: list[float] | None = None
-        self.truth: dict[int, np.ndarray] = {}
+        self.truth: dict[int, np.ndarray | None] = {}  # None: the step has no valid truth
+        self.truth_flagged = False  # the source says which steps have a valid truth (real data)
+        self.steps_without_truth = 0
+        self.path: list[tuple[np.ndarray, np.ndarray]] = []  # (estimate, truth) per scored step, real data only
+        self.gated = 0
         self.poses: dict[int, dict[str, Any]] = {}
         self.maps: dict[int, dict[str, Any]] = {}
-        self.scan_pose: dict[int, dict[str, Any]] = {}  # pose estimate at each scan's step, by scan
+        self.scan_pose: dict[int, dict[str, Any] | None] = {}  # pose errors at each scan's step, by scan
         self.map_est: dict[int, np.ndarray] = {}
         self.acc = ErrorAccumulator()
         self.next_step = 1
@@ -53,7 +64,9 @@ class EvaluatorNode:
             r = msg.get("r_true")
             self.r_true = None if r is None else [float(np.sqrt(r[0, 0])), float(np.degrees(np.sqrt(r[1, 1])))]
         elif topic == "truth":
-            self.truth[msg["step"]] = msg["pose"]
+            valid = msg.get("valid")
+            self.truth_flagged = self.truth_flagged or valid is not None
+            self.truth[msg["step"]] = None if valid is False else msg["pose"]
         elif topic == "pose":
             self.poses[msg["step"]] = msg
         elif topic == "map":
@@ -75,9 +88,14 @@ class EvaluatorNode:
         while self.next_step in self.truth and self.next_step in self.poses:
             s = self.next_step
             p, t = self.poses.pop(s), self.truth.pop(s)
+            if t is None:
+                self._skip_step(p)
+                continue
             pos, head = pose_errors(p["mean"], t)
             best, _ = pose_errors(p["best"], t)
             self.acc.add(pos, head, best)
+            if self.truth_flagged:
+                self.path.append((p["mean"], t))
             self.last_t = p["t"]
             self.next_step += 1
             if p["scans"] > self.scans_posed:  # the first pose after a scan is the scan's estimate
@@ -86,7 +104,11 @@ class EvaluatorNode:
                 self.acc.add_nees(value)
                 self.scan_pose[p["scans"] - 1] = {"pos": pos, "head": head, "best": best, "nees": value}
         while self.next_scan in self.maps and self.next_scan in self.scan_pose:
-            out.append(("metrics", self._metrics(self.maps.pop(self.next_scan), self.scan_pose.pop(self.next_scan))))
+            m, sp = self.maps.pop(self.next_scan), self.scan_pose.pop(self.next_scan)
+            if sp is None:  # no truth at the scan's step: the map counts, there is no error to publish
+                self._absorb_map(m)
+            else:
+                out.append(("metrics", self._metrics(m, sp)))
             self.next_scan += 1
         e = self.end
         complete = e is not None and self.next_step > e["step"] and self.next_scan >= e["scans"]
@@ -95,10 +117,23 @@ class EvaluatorNode:
             out.append(("summary", {"summary": self.summary()}))
         return out
 
-    def _metrics(self, m: dict[str, Any], sp: dict[str, Any]) -> dict[str, Any]:
+    def _skip_step(self, p: dict[str, Any]) -> None:
+        """A step without valid truth: not scored; a scan at it gets no metrics."""
+        self.steps_without_truth += 1
+        self.last_t = p["t"]
+        self.next_step += 1
+        if p["scans"] > self.scans_posed:
+            self.scans_posed = p["scans"]
+            self.scan_pose[p["scans"] - 1] = None
+
+    def _absorb_map(self, m: dict[str, Any]) -> None:
         for i, mu in zip(m["ids"], m["mean"], strict=True):
             self.map_est[int(i)] = mu
         self.last_r = m["r"]
+        self.gated += int(m["stats"].get("gated", 0))
+
+    def _metrics(self, m: dict[str, Any], sp: dict[str, Any]) -> dict[str, Any]:
+        self._absorb_map(m)
         assert self.truth_map is not None
         return {
             "scan": m["scan"],
@@ -120,7 +155,7 @@ class EvaluatorNode:
         assert self.truth_map is not None
         mr = map_rmse(self.map_est, self.truth_map)
         r = self.last_r
-        return {
+        out: dict[str, Any] = {
             "rmse_position_m": rp,
             "rmse_heading_deg": float(np.degrees(rh)),
             "best_rmse_position_m": rb,
@@ -149,3 +184,11 @@ class EvaluatorNode:
             "r_final_sigma": None if r is None else [float(np.sqrt(r[0, 0])), float(np.degrees(np.sqrt(r[1, 1])))],
             "r_true_sigma": self.r_true,
         }
+        if fc.gate_probability is not None:
+            out["gated_measurements"] = self.gated
+        if self.truth_flagged:
+            out["steps_without_truth"] = self.steps_without_truth
+            est = np.array([e for e, _ in self.path]).reshape(-1, 3)
+            true = np.array([t for _, t in self.path]).reshape(-1, 3)
+            out.update(aligned_errors(self.map_est, self.truth_map, est, true) or {})
+        return out

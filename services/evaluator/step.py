@@ -67,3 +67,49 @@ class ErrorAccumulator:
     def rmse(self) -> tuple[float, float, float]:
         n = max(self.n, 1)
         return math.sqrt(self.sq_pos / n), math.sqrt(self.sq_head / n), math.sqrt(self.sq_best / n)
+
+
+def rigid_align_2d(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray]:
+    """Rotation angle θ and translation t (2,) minimising Σ |R(θ) srcᵢ + t - dstᵢ|² for points (n, 2).
+
+    Kabsch in 2-D, no scale: with a, b the centred points, θ = atan2(Σ aₓb_y - a_ybₓ, Σ a·b).
+    Needs n >= 2 distinct points for a defined rotation (n = 1 gives θ = 0, a pure shift).
+    """
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - ms, dst - md
+    theta = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
+    c, s = math.cos(theta), math.sin(theta)
+    rot = np.array([[c, -s], [s, c]])
+    return theta, md - rot @ ms
+
+
+def aligned_errors(
+    est_map: dict[int, np.ndarray], true_map: dict[int, np.ndarray], est_path: np.ndarray, true_path: np.ndarray
+) -> dict[str, float] | None:
+    """Errors after moving the estimate's frame onto the truth's by the rigid fit of the map.
+
+    SLAM fixes its frame by the first pose only; on real data a heading error in the first
+    minutes, while a single landmark cluster is in view, rotates map and path together and
+    dominates the plain figures (DESIGN.md §8). The rotation and shift that best fit the mapped
+    landmarks to their true positions are applied to the path estimate (poses (n, 3) against the
+    truth (n, 3)). Returns position and heading RMSE, map RMSE, and the fit's rotation (deg) and
+    shift (m); None when fewer than two landmarks are mapped.
+    """
+    common = sorted(i for i in est_map if i in true_map)
+    if len(common) < 2 or len(est_path) == 0:
+        return None
+    src = np.array([est_map[i] for i in common])
+    dst = np.array([true_map[i] for i in common])
+    theta, t = rigid_align_2d(src, dst)
+    c, s = math.cos(theta), math.sin(theta)
+    rot = np.array([[c, -s], [s, c]])
+    dm = src @ rot.T + t - dst
+    dp = est_path[:, :2] @ rot.T + t - true_path[:, :2]
+    dh = wrap(est_path[:, 2] + theta - true_path[:, 2])
+    return {
+        "aligned_rmse_position_m": float(np.sqrt(np.mean(np.sum(dp * dp, axis=1)))),
+        "aligned_rmse_heading_deg": float(np.degrees(np.sqrt(np.mean(dh * dh)))),
+        "aligned_map_rmse_m": float(np.sqrt(np.mean(np.sum(dm * dm, axis=1)))),
+        "alignment_rotation_deg": float(np.degrees(theta)),
+        "alignment_shift_m": float(np.hypot(t[0], t[1])),
+    }

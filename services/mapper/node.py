@@ -16,7 +16,7 @@ from swarmslam.common.config import RunConfig
 from swarmslam.common.models import gate_threshold
 from swarmslam.common.node import InputError, Output
 from swarmslam.services.mapper.adapt_r import make_adapter
-from swarmslam.services.mapper.step import LandmarkMaps, gated_columns, select_columns
+from swarmslam.services.mapper.step import LandmarkMaps, gate_counts
 
 
 class MapperNode:
@@ -112,16 +112,16 @@ class MapperNode:
         if len(known):
             kid = scan["ids"][known]
             upd = maps.update(kid, p["poses"], scan["z"][known], r, self.gate)
-            if upd.fused is not None:  # outliers are not fused, nor fed to the R adaptation
-                cols, counts = gated_columns(upd, w)
-                stats.update(counts)
-                kid, upd = kid[cols], select_columns(upd, cols)
-            if len(kid):
-                set_context = getattr(self.adapter, "set_context", None)
-                if set_context is not None:  # rules that pair a landmark's innovations across scans (anfis_r)
-                    set_context(scan["scan"], kid, self.w_prior)
-                _, astats = self.adapter.update(upd, w)
-                stats.update(astats)
+            if upd.fused is not None:
+                stats.update(gate_counts(upd, w))
+            set_context = getattr(self.adapter, "set_context", None)
+            if set_context is not None:  # rules that pair a landmark's innovations across scans (anfis_r)
+                set_context(scan["scan"], kid, self.w_prior)
+            # the R adaptation sees every innovation, gated or not: choosing its samples by a gate
+            # that depends on R would feed back (a shrinking R gates more, which shrinks R); the
+            # paired statistic drops outliers by its own robust scale (anfis_r)
+            _, astats = self.adapter.update(upd, w)
+            stats.update(astats)
         if len(new):
             maps.add_observed(scan["ids"][new], p["poses"], scan["z"][new], r)
         stats["landmarks"] = maps.size

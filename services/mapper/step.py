@@ -81,10 +81,13 @@ class LandmarkMaps:
             ids, np.broadcast_to(positions, (m, n, 2)), np.broadcast_to(KNOWN_MAP_VARIANCE * np.eye(2), (m, n, 2, 2))
         )
 
-    def update(self, ids: np.ndarray, poses: np.ndarray, z: np.ndarray, r: np.ndarray) -> EkfUpdate:
-        """EKF-update landmarks ``ids`` of every particle with measurements z (K, 2) from poses (M, 3)."""
+    def update(
+        self, ids: np.ndarray, poses: np.ndarray, z: np.ndarray, r: np.ndarray, gate: float | None = None
+    ) -> EkfUpdate:
+        """EKF-update landmarks ``ids`` of every particle with measurements z (K, 2) from poses (M, 3);
+        with ``gate``, outlier pairs keep their prior (``ekf_update``)."""
         s = self.slots(ids)
-        upd = ekf_update(self.means[:, s], self.covs[:, s], poses, z, r)
+        upd = ekf_update(self.means[:, s], self.covs[:, s], poses, z, r, gate)
         self.means[:, s] = upd.mean
         self.covs[:, s] = upd.cov
         return upd
@@ -109,3 +112,11 @@ class LandmarkMaps:
             "means": self.means[:, :n].copy(),
             "covs": self.covs[:, :n].copy(),
         }
+
+
+def gate_counts(upd: EkfUpdate, w: np.ndarray) -> dict[str, int]:
+    """A gated update's counts: ``gated``, the measurements that particles holding more than half
+    the weight ``w`` (M,) did not fuse, and ``gated_pairs``, the (particle, landmark) pairs not fused."""
+    assert upd.fused is not None
+    gated_weight = w @ ~upd.fused  # (K,): weight of the particles that gated each measurement
+    return {"gated": int(np.sum(gated_weight > 0.5)), "gated_pairs": int(np.sum(~upd.fused))}

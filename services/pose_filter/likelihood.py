@@ -3,6 +3,18 @@
 ``ScanObservation`` bundles what one scan brings to the pose filter: the measurements of the
 re-observed landmarks and, from the mapper's map prior, every particle's EKF of each of them.
 Poses may carry extra leading axes (e.g. candidate poses of a swarm): shape (..., M, 3).
+
+**Outlier gate** (``ScanObservation.gate``, from ``FilterConfig.gate_probability``): a measurement
+whose squared Mahalanobis innovation d² = vᵀ Z⁻¹ v at a particle's pose exceeds the χ²₂ quantile γ
+is an outlier for that particle. The mapper does not fuse it into that particle's EKF
+(``mapper.ekf.ekf_update``), and here its term is capped: d² is replaced by min(d², γ) in the
+fitness and the log-likelihood, so a gated term scores the density at the gate's edge. Capping
+rather than dropping the term: a particle must not gain weight by being so far off that it gates
+a measurement its neighbours explain. Both sides decide from the same numbers: the particles'
+poses as published, the map prior's means and covariances (the mapper's EKFs before the update)
+and its R, through the same functions (``observe_jacobians``, ``inv2``, ``mahalanobis2``); and
+because the capped term is continuous at d² = γ, a measurement at the gate's edge weighs the same
+whichever side of it rounding puts it on.
 """
 
 from __future__ import annotations
@@ -16,12 +28,14 @@ from swarmslam.common.models import innovation, inv2, mahalanobis2, observe_jaco
 
 @dataclass(frozen=True)
 class ScanObservation:
-    """z (K, 2) measured; mean (M, K, 2) and cov (M, K, 2, 2) per particle; r (2, 2)."""
+    """z (K, 2) measured; mean (M, K, 2) and cov (M, K, 2, 2) per particle; r (2, 2); the χ²₂ gate
+    on d² (None: every measurement counts in full; module docstring)."""
 
     z: np.ndarray
     mean: np.ndarray
     cov: np.ndarray
     r: np.ndarray
+    gate: float | None = None
 
     @property
     def k(self) -> int:
@@ -36,18 +50,24 @@ def innovations(poses: np.ndarray, obs: ScanObservation) -> tuple[np.ndarray, np
     return v, s, hv, hf
 
 
+def gated_mahalanobis2(v: np.ndarray, s_inv: np.ndarray, gate: float | None) -> np.ndarray:
+    """vᵀ S⁻¹ v (..., K), capped at ``gate`` when there is one (module docstring)."""
+    d2 = mahalanobis2(v, s_inv)
+    return d2 if gate is None else np.minimum(d2, gate)
+
+
 def scan_fitness(poses: np.ndarray, obs: ScanObservation) -> np.ndarray:
     """Sum over re-observed landmarks of the Mahalanobis innovation (eq. 27), shape (..., M)."""
     v, s, _, _ = innovations(poses, obs)
     s_inv, _ = inv2(s)
-    return mahalanobis2(v, s_inv).sum(axis=-1)
+    return gated_mahalanobis2(v, s_inv, obs.gate).sum(axis=-1)
 
 
 def scan_loglik(poses: np.ndarray, obs: ScanObservation) -> np.ndarray:
     """Log-likelihood of the scan at each pose (eq. 31, summed over landmarks), shape (..., M)."""
     v, s, _, _ = innovations(poses, obs)
     s_inv, det = inv2(s)
-    return (-0.5 * mahalanobis2(v, s_inv) - np.log(2.0 * np.pi) - 0.5 * np.log(det)).sum(axis=-1)
+    return (-0.5 * gated_mahalanobis2(v, s_inv, obs.gate) - np.log(2.0 * np.pi) - 0.5 * np.log(det)).sum(axis=-1)
 
 
 def gauss_logpdf3(d: np.ndarray, cov: np.ndarray, jitter: float = 1e-12) -> np.ndarray:

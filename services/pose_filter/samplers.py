@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common.config import FilterConfig
-from swarmslam.common.models import inv2, wrap
+from swarmslam.common.models import inv2, mahalanobis2, wrap
 from swarmslam.services.pose_filter.likelihood import (
     ScanObservation,
     gauss_logpdf3,
@@ -58,6 +58,9 @@ def gaussian_proposal(poses: np.ndarray, pv: np.ndarray, obs: ScanObservation) -
 
     Each landmark is a Kalman update of the pose, relinearised at the running mean. The Kalman form
     equals Bailey's information form (matrix inversion lemma) without inverting a possibly singular Pv.
+    With a gate, a landmark whose innovation is an outlier for a particle (d² under the innovation
+    covariance Hv Pv Hvᵀ + Z, pose uncertainty included, above the gate) leaves that particle's
+    proposal unchanged; the weight then caps its term (likelihood.py).
     """
     xv, p = poses.copy(), pv.copy()
     for k in range(obs.k):
@@ -67,6 +70,8 @@ def gaussian_proposal(poses: np.ndarray, pv: np.ndarray, obs: ScanObservation) -
         pht = p @ np.swapaxes(hv, -1, -2)  # (M, 3, 2)
         t_inv, _ = inv2(hv @ pht + s)
         gain = pht @ t_inv
+        if obs.gate is not None:
+            gain = gain * (mahalanobis2(v, t_inv) <= obs.gate)[:, None, None]
         xv = xv + (gain @ v[..., None])[..., 0]
         xv[:, 2] = wrap(xv[:, 2])
         p = p - gain @ np.swapaxes(pht, -1, -2)

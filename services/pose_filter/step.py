@@ -7,13 +7,14 @@ poses (M, 3), log-weights (M,), accumulated motion covariance (M, 3, 3).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from swarmslam.common.config import FilterConfig, Scenario
-from swarmslam.common.models import MotionModel, wrap
+from swarmslam.common.models import MotionModel, gate_threshold, wrap
 from swarmslam.common.rng import POSE_PREDICT, POSE_RESAMPLE, POSE_SCAN, step_rng
 from swarmslam.services.pose_filter import weights as W
 from swarmslam.services.pose_filter.likelihood import ScanObservation, sample_gauss3
@@ -43,6 +44,11 @@ class PoseFilter:
         self.motion = motion
         self.q = scenario.q_filter()
         self.q_chol = np.linalg.cholesky(self.q)
+        self.q_rate = scenario.q_rate()  # per unit time (unicycle odometry), else None: q per step
+        self.q_rate_sqrt = None if self.q_rate is None else np.sqrt(self.q_rate)  # diagonal: its Cholesky factor
+        scale = (scenario.speed_scale, scenario.turn_scale)
+        self.u_scale = None if scale == (1.0, 1.0) else np.array(scale, dtype=np.float64)
+        self.gate = gate_threshold(fcfg.gate_probability)
         self.poses = np.tile(np.asarray(start_pose, dtype=np.float64), (m, 1))
         self.logw = np.full(m, -np.log(m))
         self.pv = np.zeros((m, 3, 3))
@@ -58,23 +64,43 @@ class PoseFilter:
 
         FastSLAM 1.0 and the paper's PSO draw each particle's own control noise (Bailey's
         SWITCH_PREDICT_NOISE = 1); Gaussian-proposal samplers move the mean noise-free and
-        accumulate the motion covariance Pv = Gv Pv Gvᵀ + Gu Q Guᵀ instead.
+        accumulate the motion covariance Pv = Gv Pv Gvᵀ + Gu Q Guᵀ instead. The control is first
+        scaled by the scenario's calibration (speed_scale, turn_scale) when it has one.
         """
+        if self.u_scale is not None:
+            u = u * self.u_scale
+        q, q_chol = self._control_noise(u, dt)
         if self.with_cov:
             gv, gu = self.motion.jacobians(self.poses, u[0], u[1], dt)
-            self.pv = gv @ self.pv @ np.swapaxes(gv, -1, -2) + gu @ self.q @ np.swapaxes(gu, -1, -2)
+            self.pv = gv @ self.pv @ np.swapaxes(gv, -1, -2) + gu @ q @ np.swapaxes(gu, -1, -2)
             self.poses = self.motion.predict(self.poses, u[0], u[1], dt)
             return
         if self._interval_rng is None:  # one generator per interval between scans, seeded by its index
             self._interval_rng = step_rng(self.seed, POSE_PREDICT, self.scans)
-        noisy = u + self._interval_rng.standard_normal((len(self.poses), 2)) @ self.q_chol.T
+        noisy = u + self._interval_rng.standard_normal((len(self.poses), 2)) @ q_chol.T
         self.poses = self.motion.predict(self.poses, noisy[:, 0], noisy[:, 1], dt)
+
+    def _control_noise(self, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The control noise covariance of this step and its Cholesky factor, both (2, 2).
+
+        Q per step (Bailey) unless the scenario gives noise per unit time: then Q = q_rate / dt, so
+        the pose error Gu Q Guᵀ of the step grows like q_rate · dt for the unicycle (Gu ∝ dt), and
+        zero while the command is zero (a robot told to stand still does not drift).
+        """
+        if self.q_rate is None:
+            return self.q, self.q_chol
+        assert self.q_rate_sqrt is not None
+        if dt <= 0.0 or not np.any(u != 0.0):
+            return np.zeros((2, 2)), np.zeros((2, 2))
+        return self.q_rate / dt, self.q_rate_sqrt / np.sqrt(dt)
 
     # -- scan ---------------------------------------------------------------------------------
     def update(self, obs: ScanObservation, n_new: int) -> ScanResult:
         """Sample and weight the particles with the scan, then resample when Neff < fraction·M."""
         m = len(self.poses)
         rng = step_rng(self.seed, POSE_SCAN, self.scans)
+        if self.gate is not None:
+            obs = dataclasses.replace(obs, gate=self.gate)
         neff_before = W.neff(self.logw)
         stats: dict[str, Any] = {"reobserved": obs.k, "new": n_new}
         if obs.k > 0:
