@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from swarmslam.common import messages
+from swarmslam.services.cli.cmd_run import TABLE, print_table
 from swarmslam.services.cli.options import add_run_options, config_from_args, warnings_to_stderr
 from swarmslam.services.replay_offline import (
     RECORDING_NAME,
@@ -21,18 +22,6 @@ from swarmslam.services.replay_offline import (
     recorded_config,
     reprocess,
 )
-
-SHOWN = [
-    ("rmse_position_m", "RMS position error", "m"),
-    ("rmse_heading_deg", "RMS heading error", "deg"),
-    ("final_position_error_m", "final position error", "m"),
-    ("map_rmse_m", "map RMS error", "m"),
-    ("nees_pose_mean", "pose NEES (mean)", ""),
-    ("scans", "scans", ""),
-    ("steps", "control steps", ""),
-    ("wall_s", "wall time", "s"),
-    ("realtime_factor", "real-time factor", "x"),
-]
 
 
 def register(sub: Any) -> None:
@@ -108,7 +97,4 @@ def print_summary(s: dict[str, Any]) -> None:
         f"swarmslam reprocess {s.get('source_recording')}: {s.get('variant', '?')} with "
         f"{s.get('particles', '?')} particles, seed {s.get('seed', '?')}"
     )
-    for key, label, unit in SHOWN:
-        v = s.get(key)
-        text = "n/a" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
-        print(f"  {label:24s} {text:>12s} {unit}")
+    print_table(s, [row for row in TABLE if not row[0].startswith("messages_")])

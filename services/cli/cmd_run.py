@@ -59,15 +59,20 @@ def default_run_id(cfg) -> str:
     return f"{cfg.filter.variant}-m{cfg.filter.particles}-s{cfg.seed}-{stamp}"
 
 
+def print_table(s: dict[str, Any], rows: list[tuple[str, str, str]]) -> None:
+    """One summary figure per line: label, value, unit."""
+    for k, label, unit in rows:
+        v = s.get(k)
+        text = "n/a" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
+        print(f"  {label:24s} {text:>12s} {unit}")
+
+
 def print_summary(s: dict[str, Any]) -> None:
     print(
         f"\nswarmslam run {s.get('run_id')}: {s.get('variant')} with {s.get('particles')} particles, "
         f"seed {s.get('seed')}, scenario {s.get('scenario')}, world {s.get('world')}"
     )
-    for k, label, unit in TABLE:
-        v = s.get(k)
-        text = "n/a" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
-        print(f"  {label:24s} {text:>12s} {unit}")
+    print_table(s, TABLE)
     if s.get("r_final_sigma"):
         print(f"  {'R final (sigma r, b)':24s} {s['r_final_sigma'][0]:.3f} m, {s['r_final_sigma'][1]:.3f} deg")
     if s.get("failure"):
