@@ -16,7 +16,7 @@ from typing import Any
 
 from swarmslam.common import messages
 from swarmslam.services.cli.busopts import add_bus_options, open_bus
-from swarmslam.services.cli.cmd_run import CONSUMERS, launch
+from swarmslam.services.cli.cmd_run import CONSUMERS, add_launch_options, launch
 from swarmslam.services.cli.options import add_run_options, config_from_args, rate_type, warnings_to_stderr
 
 
@@ -32,13 +32,6 @@ def register(sub: Any) -> None:
         "filter cannot restart in the middle of its own stream.",
     )
     p.add_argument("file", metavar="FILE.mcap", help="the recording to replay")
-    p.add_argument(
-        "--rate",
-        type=rate_type,
-        default=0.0,
-        metavar="max|FACTOR",
-        help="'max' (default): as fast as the services allow, without loss; FACTOR: sim time at FACTOR x real time",
-    )
     p.add_argument(
         "--topics",
         default=",".join(messages.INPUT_TOPICS),
@@ -60,10 +53,7 @@ def register(sub: Any) -> None:
         metavar="LIST",
         help=f"with --no-services: services to wait for before publishing (default {CONSUMERS})",
     )
-    p.add_argument("--viewer", action="store_true", help="also start the Rerun monitor and spawn the viewer")
-    p.add_argument("--save-rrd", metavar="FILE", help="also start the Rerun monitor and save an .rrd file")
-    p.add_argument("--timeout", type=float, metavar="S", help="stop after S seconds of wall time")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_launch_options(p)
     add_run_options(p)
     add_bus_options(p)
     p.set_defaults(func=run)

@@ -36,22 +36,27 @@ def register(sub) -> None:
     )
     add_run_options(p)
     p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="folder for run.mcap, summary.json, config.json and service logs (default recordings/<run id>)",
+    )
+    add_launch_options(p)
+    p.set_defaults(func=run)
+
+
+def add_launch_options(p) -> None:
+    """Options of the commands that launch the services (run, replay)."""
+    p.add_argument(
         "--rate",
         type=rate_type,
         default=0.0,
         metavar="max|FACTOR",
         help="'max' (default): as fast as the services allow, without loss; FACTOR: sim time at FACTOR x real time",
     )
-    p.add_argument(
-        "--out",
-        metavar="DIR",
-        help="folder for run.mcap, summary.json, config.json and service logs (default recordings/<run id>)",
-    )
     p.add_argument("--viewer", action="store_true", help="also start the Rerun monitor and spawn the viewer")
     p.add_argument("--save-rrd", metavar="FILE", help="also start the Rerun monitor and save an .rrd file")
     p.add_argument("--timeout", type=float, metavar="S", help="stop the run after S seconds of wall time")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
 
 
 def default_run_id(cfg) -> str:
