@@ -43,9 +43,10 @@ the Vicon motion by 0.15-0.25 s (a cross-correlation of commanded and Vicon spee
 gives 0.15-0.225 s on dataset 6; DESIGN.md §8 says 0.20-0.25 s on datasets 6 and 7), so the
 default 0.2 s puts each command where the robot executes it. Without it the predicted heading
 at a scan leads the true one by up to 0.2 s of turning (0.08 rad at 0.4 rad/s, four times the
-bearing noise): FastSLAM 1.0 with 100 particles on dataset 6 robot 2 (scenario ``utias``, no gate,
-seed 1) reached 1.68 m RMS with the recorded times and 0.45 m with the delay. 0 keeps the
-recorded times.
+bearing noise). FastSLAM 1.0 with 100 particles on dataset 6, robots 2, 3 and 5, seeds 1-3
+(scenario ``utias``, gate 0.999): median RMS position error 1.34 m with the recorded times and
+0.77 m with the delay (0.52 and 0.33 m after the rigid alignment), better in 8 of the 9 paired
+runs. 0 keeps the recorded times.
 """
 
 from __future__ import annotations
