@@ -25,9 +25,9 @@ import time
 from typing import Any
 
 import numpy as np
-from scipy.stats import wilcoxon
 
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
+from swarmslam.services.experiment import wilcoxon_p
 from swarmslam.services.offline import run_offline
 
 BAILEY_WORLD = "/work/shared/data/bailey/example_webmap.mat"
@@ -80,7 +80,7 @@ def table(results: dict[str, list[dict[str, Any]]]) -> str:
         else:
             win = f"{int(np.sum(e < ref))}/{len(e)}"
             d = e - ref
-            p = f"{wilcoxon(d).pvalue:.3f}" if np.any(d != 0) else "1"
+            p = f"{wilcoxon_p(d):.3f}"
         fired = np.median([r.get("pso_fired_scans", 0) for r in rs])
         resamp = np.median([r["resamples"] for r in rs])
         wall = np.median([r["wall_s"] for r in rs])

@@ -25,9 +25,9 @@ import time
 from typing import Any
 
 import numpy as np
-from scipy.stats import wilcoxon
 
 from swarmslam.common.config import FilterConfig, RunConfig, load_scenario, make_filter_config
+from swarmslam.services.experiment import wilcoxon_p
 from swarmslam.services.offline import run_offline
 
 BAILEY_WORLD = "/work/shared/data/bailey/example_webmap.mat"
@@ -113,7 +113,7 @@ def rmse_table(results: dict[str, list[dict[str, Any]]]) -> str:
         else:
             d = e - ref
             win = f"{int(np.sum(d < 0))}/{len(e)}"
-            p = f"{wilcoxon(d).pvalue:.3f}" if np.any(d != 0) else "1"
+            p = f"{wilcoxon_p(d):.3f}"
         wall = np.median([r["wall_s"] for r in rs])
         lines.append(
             f"{name:<20}{len(e):>5}{med:>8.2f}{q25:>7.2f}{q75:>7.2f}{np.mean(e):>7.2f}"
