@@ -7,6 +7,8 @@ simulator, whose functions are named where they are ported.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 TWO_PI = 2.0 * np.pi
@@ -16,6 +18,16 @@ def wrap(angle: np.ndarray | float) -> np.ndarray:
     """Wrap angles to [-pi, pi] as Bailey's ``pi_to_pi`` does (mod 2 pi, then shift)."""
     a = np.mod(angle, TWO_PI)
     return np.where(a > np.pi, a - TWO_PI, a)
+
+
+def wrap_scalar(angle: float) -> float:
+    """``wrap`` for one Python float, bit for bit, without numpy's per-call cost."""
+    r = math.fmod(angle, TWO_PI)
+    if r == 0.0:
+        r = 0.0  # numpy's mod gives +0.0 where fmod gives -0.0
+    elif r < 0.0:
+        r += TWO_PI
+    return r - TWO_PI if r > math.pi else r
 
 
 # --- bicycle model (Bailey's vehicle_model, paper eq. 45) -----------------------------------
@@ -203,6 +215,7 @@ class MotionModel:
             raise ValueError(f"unknown motion model {name!r}: use 'bicycle' or 'unicycle'")
         self.name = name
         self.wheelbase = float(wheelbase)
+        self.code = 0 if name == "bicycle" else 1  # the compiled kernels' model switch
 
     def predict(self, pose: np.ndarray, u0, u1, dt: float) -> np.ndarray:
         if self.name == "bicycle":

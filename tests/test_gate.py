@@ -64,7 +64,8 @@ def test_without_a_gate_the_likelihood_is_the_plain_sum():
     v, s, _, _ = innovations(poses, obs)
     s_inv, det = inv2(s)
     plain = (-0.5 * mahalanobis2(v, s_inv) - np.log(2.0 * np.pi) - 0.5 * np.log(det)).sum(axis=-1)
-    np.testing.assert_array_equal(scan_loglik(poses, obs), plain)
+    # the compiled kernel sums in its own order: equal to round-off
+    np.testing.assert_allclose(scan_loglik(poses, obs), plain, rtol=1e-13, atol=1e-12)
 
 
 def test_fastslam2_proposal_ignores_a_gated_measurement():

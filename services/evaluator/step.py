@@ -7,12 +7,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarmslam.common.models import wrap
+from swarmslam.common.models import wrap, wrap_scalar
 
 
 def pose_errors(est: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     """Position error (m) and absolute heading error (rad) of one pose estimate."""
-    return float(math.hypot(est[0] - truth[0], est[1] - truth[1])), float(abs(wrap(est[2] - truth[2])))
+    e0, e1, e2 = est.tolist()
+    t0, t1, t2 = truth.tolist()
+    return math.hypot(e0 - t0, e1 - t1), abs(wrap_scalar(e2 - t2))
 
 
 def nees(est: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> float | None:

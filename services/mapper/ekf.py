@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarmslam.common.models import innovation, inv2, mahalanobis2, observe_jacobians
+from swarmslam.common import kernels as K
 
 
 @dataclass
@@ -36,21 +36,17 @@ def ekf_update(
     """Update landmark EKFs mean (M, K, 2), cov (M, K, 2, 2) with measurements z (K, 2) from poses (M, 3).
 
     ``gate`` (a χ²₂ quantile, ``models.gate_threshold``): pairs with vᵀ S⁻¹ v above it keep their prior.
+    One compiled loop over the pairs (``kernels.ekf_update``).
     """
-    zp, _, hf = observe_jacobians(poses[:, None, :], mean)
-    hft = np.swapaxes(hf, -1, -2)
-    hph = hf @ cov @ hft
-    s = hph + r
-    s_inv, _ = inv2(s)
-    gain = cov @ hft @ s_inv  # eq. 19
-    v = innovation(np.broadcast_to(z, zp.shape).copy(), zp)
-    new_mean = mean + (gain @ v[..., None])[..., 0]  # eq. 20
-    ikh = np.eye(2) - gain @ hf
-    new_cov = ikh @ cov @ np.swapaxes(ikh, -1, -2) + gain @ r @ np.swapaxes(gain, -1, -2)  # eq. 21, Joseph form
-    new_cov = 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
-    if gate is None:
-        return EkfUpdate(new_mean, new_cov, v, s, hph)
-    fused = mahalanobis2(v, s_inv) <= gate
-    new_mean = np.where(fused[..., None], new_mean, mean)
-    new_cov = np.where(fused[..., None, None], new_cov, cov)
-    return EkfUpdate(new_mean, new_cov, v, s, hph, fused)
+    c = np.ascontiguousarray
+    gated = gate is not None
+    new_mean, new_cov, v, s, hph, fused = K.ekf_update(
+        c(mean, dtype=np.float64),
+        c(cov, dtype=np.float64),
+        c(poses, dtype=np.float64),
+        c(z, dtype=np.float64),
+        c(r, dtype=np.float64),
+        gated,
+        float(gate) if gated else np.inf,
+    )
+    return EkfUpdate(new_mean, new_cov, v, s, hph, fused if gated else None)

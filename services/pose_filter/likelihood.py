@@ -12,7 +12,7 @@ fitness and the log-likelihood, so a gated term scores the density at the gate's
 rather than dropping the term: a particle must not gain weight by being so far off that it gates
 a measurement its neighbours explain. Both sides decide from the same numbers: the particles'
 poses as published, the map prior's means and covariances (the mapper's EKFs before the update)
-and its R, through the same functions (``observe_jacobians``, ``inv2``, ``mahalanobis2``); and
+and its R, through the same compiled code (``kernels._innovation``, ``kernels._mahalanobis``); and
 because the capped term is continuous at d² = γ, a measurement at the gate's edge weighs the same
 whichever side of it rounding puts it on.
 """
@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarmslam.common.models import innovation, inv2, mahalanobis2, observe_jacobians
+from swarmslam.common import kernels as K
+from swarmslam.common.models import innovation, observe_jacobians
 
 
 @dataclass(frozen=True)
@@ -50,24 +51,27 @@ def innovations(poses: np.ndarray, obs: ScanObservation) -> tuple[np.ndarray, np
     return v, s, hv, hf
 
 
-def gated_mahalanobis2(v: np.ndarray, s_inv: np.ndarray, gate: float | None) -> np.ndarray:
-    """vᵀ S⁻¹ v (..., K), capped at ``gate`` when there is one (module docstring)."""
-    d2 = mahalanobis2(v, s_inv)
-    return d2 if gate is None else np.minimum(d2, gate)
+def scan_terms(poses: np.ndarray, obs: ScanObservation) -> tuple[np.ndarray, np.ndarray]:
+    """Fitness (eq. 27) and log-likelihood (eq. 31) of the scan at poses (..., M, 3), each (..., M).
+
+    One compiled loop over poses and landmarks (``kernels.scan_terms``), the gated d² computed by
+    the same code as the mapper's EKF update.
+    """
+    c = np.ascontiguousarray
+    flat = c(poses, dtype=np.float64).reshape(-1, 3)
+    gate = np.inf if obs.gate is None else float(obs.gate)
+    fit, ll = K.scan_terms(flat, c(obs.z), c(obs.mean), c(obs.cov), c(obs.r), gate)
+    return fit.reshape(poses.shape[:-1]), ll.reshape(poses.shape[:-1])
 
 
 def scan_fitness(poses: np.ndarray, obs: ScanObservation) -> np.ndarray:
     """Sum over re-observed landmarks of the Mahalanobis innovation (eq. 27), shape (..., M)."""
-    v, s, _, _ = innovations(poses, obs)
-    s_inv, _ = inv2(s)
-    return gated_mahalanobis2(v, s_inv, obs.gate).sum(axis=-1)
+    return scan_terms(poses, obs)[0]
 
 
 def scan_loglik(poses: np.ndarray, obs: ScanObservation) -> np.ndarray:
     """Log-likelihood of the scan at each pose (eq. 31, summed over landmarks), shape (..., M)."""
-    v, s, _, _ = innovations(poses, obs)
-    s_inv, det = inv2(s)
-    return (-0.5 * gated_mahalanobis2(v, s_inv, obs.gate) - np.log(2.0 * np.pi) - 0.5 * np.log(det)).sum(axis=-1)
+    return scan_terms(poses, obs)[1]
 
 
 def gauss_logpdf3(d: np.ndarray, cov: np.ndarray, jitter: float = 1e-12) -> np.ndarray:

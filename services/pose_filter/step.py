@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common import kernels as K
 from swarmslam.common.config import FilterConfig, Scenario
 from swarmslam.common.models import MotionModel, gate_threshold, wrap
 from swarmslam.common.rng import POSE_PREDICT, POSE_RESAMPLE, POSE_SCAN, step_rng
@@ -71,14 +72,16 @@ class PoseFilter:
             u = u * self.u_scale
         q, q_chol = self._control_noise(u, dt)
         if self.with_cov:
-            gv, gu = self.motion.jacobians(self.poses, u[0], u[1], dt)
-            self.pv = gv @ self.pv @ np.swapaxes(gv, -1, -2) + gu @ q @ np.swapaxes(gu, -1, -2)
-            self.poses = self.motion.predict(self.poses, u[0], u[1], dt)
+            self.poses, self.pv = K.predict_with_covariance(
+                self.poses, self.pv, float(u[0]), float(u[1]), q, self.motion.code, self.motion.wheelbase, float(dt)
+            )
             return
         if self._interval_rng is None:  # one generator per interval between scans, seeded by its index
             self._interval_rng = step_rng(self.seed, POSE_PREDICT, self.scans)
-        noisy = u + self._interval_rng.standard_normal((len(self.poses), 2)) @ q_chol.T
-        self.poses = self.motion.predict(self.poses, noisy[:, 0], noisy[:, 1], dt)
+        normals = self._interval_rng.standard_normal((len(self.poses), 2))
+        self.poses = K.predict_noisy(
+            self.poses, float(u[0]), float(u[1]), normals, q_chol, self.motion.code, self.motion.wheelbase, float(dt)
+        )
 
     def _control_noise(self, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The control noise covariance of this step and its Cholesky factor, both (2, 2).
@@ -139,10 +142,5 @@ class PoseFilter:
 def pose_estimate(poses: np.ndarray, logw: np.ndarray) -> dict[str, Any]:
     """Weighted particle mean and covariance (heading deviations wrapped about the circular mean)."""
     w = np.exp(logw)
-    mean = np.empty(3)
-    mean[:2] = w @ poses[:, :2]
-    mean[2] = np.arctan2(w @ np.sin(poses[:, 2]), w @ np.cos(poses[:, 2]))
-    d = poses - mean
-    d[:, 2] = wrap(d[:, 2])
-    cov = (d * w[:, None]).T @ d
-    return {"mean": mean, "cov": 0.5 * (cov + cov.T), "best": poses[int(np.argmax(logw))].copy(), "neff": W.neff(logw)}
+    mean, cov = K.pose_moments(poses, w)
+    return {"mean": mean, "cov": cov, "best": poses[int(np.argmax(logw))].copy(), "neff": float(1.0 / np.dot(w, w))}

@@ -1,0 +1,288 @@
+"""Compiled kernels for the per-control-step hot path (numba), one loop over particles each.
+
+A control step costs little arithmetic (a few flops per particle) but, written as a chain of numpy
+calls, pays a microsecond of dispatch per call on arrays of 100 particles; 17,000 steps a run make
+that the filter's main cost. These kernels fuse each step into one call. They are the only
+implementation (the services and the offline engine both call them), compiled once and cached on
+disk (``cache=True``). No fast-math: results are IEEE-exact and the same on every run.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True, inline="always")
+def wrap1(a: float) -> float:
+    """One angle to [-pi, pi] exactly as ``models.wrap`` does (numpy's mod 2 pi, then shift).
+
+    Inside (-2 pi, 2 pi) numpy's mod is a itself or a + 2 pi, so the costly fmod is skipped there;
+    the result is bit for bit the same (tests/test_models.py).
+    """
+    if not (-TWO_PI < a < TWO_PI):  # also NaN
+        r = np.fmod(a, TWO_PI)
+        if r == 0.0:
+            r = 0.0  # numpy's mod gives +0.0 where fmod gives -0.0
+        elif r < 0.0:
+            r += TWO_PI
+    elif a > 0.0:
+        r = a
+    elif a < 0.0:
+        r = a + TWO_PI
+    else:
+        r = 0.0
+    if r > math.pi:
+        r -= TWO_PI
+    return r
+
+
+@njit(cache=True)
+def predict_noisy(
+    poses: np.ndarray,
+    u0: float,
+    u1: float,
+    normals: np.ndarray,
+    chol: np.ndarray,
+    model: int,
+    wheelbase: float,
+    dt: float,
+) -> np.ndarray:
+    """Each particle moved by the control plus its own noise ``chol @ normal`` (Bailey's predict).
+
+    ``model`` 0 is the bicycle (speed, steer, ``wheelbase``), 1 the unicycle (speed, turn rate).
+    """
+    m = poses.shape[0]
+    out = np.empty((m, 3))
+    for i in range(m):
+        a = u0 + chol[0, 0] * normals[i, 0] + chol[0, 1] * normals[i, 1]
+        b = u1 + chol[1, 0] * normals[i, 0] + chol[1, 1] * normals[i, 1]
+        _move(poses, out, i, a, b, model, wheelbase, dt)
+    return out
+
+
+@njit(cache=True)
+def predict_mean(poses: np.ndarray, u0: float, u1: float, model: int, wheelbase: float, dt: float) -> np.ndarray:
+    """Each particle moved by the noise-free control (Gaussian-proposal samplers)."""
+    m = poses.shape[0]
+    out = np.empty((m, 3))
+    for i in range(m):
+        _move(poses, out, i, u0, u1, model, wheelbase, dt)
+    return out
+
+
+@njit(cache=True, inline="always")
+def _move(
+    poses: np.ndarray, out: np.ndarray, i: int, a: float, b: float, model: int, wheelbase: float, dt: float
+) -> None:
+    x, y, phi = poses[i, 0], poses[i, 1], poses[i, 2]
+    vdt = a * dt
+    if model == 0:
+        out[i, 0] = x + vdt * math.cos(b + phi)
+        out[i, 1] = y + vdt * math.sin(b + phi)
+        out[i, 2] = wrap1(phi + vdt * math.sin(b) / wheelbase)
+    else:
+        out[i, 0] = x + vdt * math.cos(phi)
+        out[i, 1] = y + vdt * math.sin(phi)
+        out[i, 2] = wrap1(phi + b * dt)
+
+
+@njit(cache=True)
+def pose_moments(poses: np.ndarray, ws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean (circular for heading) and covariance of poses (M, 3) under weights ``ws`` (M,).
+
+    Heading deviations are wrapped about the circular mean; the covariance is symmetric by
+    construction. The weights must sum to one.
+    """
+    m = poses.shape[0]
+    mean = np.zeros(3)
+    s = 0.0
+    c = 0.0
+    for i in range(m):
+        w = ws[i]
+        mean[0] += w * poses[i, 0]
+        mean[1] += w * poses[i, 1]
+        s += w * math.sin(poses[i, 2])
+        c += w * math.cos(poses[i, 2])
+    mean[2] = math.atan2(s, c)
+    cov = np.zeros((3, 3))
+    for i in range(m):
+        w = ws[i]
+        d0 = poses[i, 0] - mean[0]
+        d1 = poses[i, 1] - mean[1]
+        d2 = wrap1(poses[i, 2] - mean[2])
+        cov[0, 0] += w * d0 * d0
+        cov[0, 1] += w * d0 * d1
+        cov[0, 2] += w * d0 * d2
+        cov[1, 1] += w * d1 * d1
+        cov[1, 2] += w * d1 * d2
+        cov[2, 2] += w * d2 * d2
+    cov[1, 0] = cov[0, 1]
+    cov[2, 0] = cov[0, 2]
+    cov[2, 1] = cov[1, 2]
+    return mean, cov
+
+
+# --- range-bearing terms shared by the pose filter's weights and the mapper's EKF update -------
+# Both sides must take the same gate decision from the same numbers (pose_filter/likelihood.py),
+# so both call ``_innovation`` and ``_mahalanobis``.
+
+
+@njit(cache=True, inline="always")
+def _innovation(pose: np.ndarray, zk: np.ndarray, lm: np.ndarray, c: np.ndarray, r: np.ndarray):
+    """Innovation v, landmark Jacobian Hf, map part Hf Σ Hfᵀ and S = Hf Σ Hfᵀ + R of one pair (eq. 18)."""
+    dx = lm[0] - pose[0]
+    dy = lm[1] - pose[1]
+    d2 = dx * dx + dy * dy
+    d = math.sqrt(d2)
+    v0 = zk[0] - d
+    v1 = wrap1(zk[1] - wrap1(math.atan2(dy, dx) - pose[2]))
+    h00, h01, h10, h11 = dx / d, dy / d, -dy / d2, dx / d2
+    a00 = h00 * c[0, 0] + h01 * c[1, 0]  # A = Hf Σ
+    a01 = h00 * c[0, 1] + h01 * c[1, 1]
+    a10 = h10 * c[0, 0] + h11 * c[1, 0]
+    a11 = h10 * c[0, 1] + h11 * c[1, 1]
+    p00 = a00 * h00 + a01 * h01  # Hf Σ Hfᵀ
+    p01 = a00 * h10 + a01 * h11
+    p10 = a10 * h00 + a11 * h01
+    p11 = a10 * h10 + a11 * h11
+    return v0, v1, h00, h01, h10, h11, p00, p01, p10, p11, p00 + r[0, 0], p01 + r[0, 1], p10 + r[1, 0], p11 + r[1, 1]
+
+
+@njit(cache=True, inline="always")
+def _mahalanobis(v0: float, v1: float, s00: float, s01: float, s10: float, s11: float):
+    """vᵀ S⁻¹ v with S⁻¹ in closed form, and det S."""
+    det = s00 * s11 - s01 * s10
+    i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+    return v0 * (i00 * v0 + i01 * v1) + v1 * (i10 * v0 + i11 * v1), det, i00, i01, i10, i11
+
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+@njit(cache=True)
+def scan_terms(
+    poses: np.ndarray, z: np.ndarray, mean: np.ndarray, cov: np.ndarray, r: np.ndarray, gate: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fitness (sum of capped d², eq. 27) and log-likelihood (eq. 31) of a scan at N poses.
+
+    ``poses`` (N, 3) are candidate poses of the M particles in turn (pose n belongs to particle
+    n mod M), ``mean`` (M, K, 2) and ``cov`` (M, K, 2, 2) the particles' EKFs of the K re-observed
+    landmarks, z (K, 2) their measurements, ``gate`` the χ²₂ cap on d² (inf: none).
+    """
+    n, m, k = poses.shape[0], mean.shape[0], z.shape[0]
+    fit = np.zeros(n)
+    ll = np.zeros(n)
+    for i in range(n):
+        j = i % m
+        for q in range(k):
+            t = _innovation(poses[i], z[q], mean[j, q], cov[j, q], r)
+            d2, det, _, _, _, _ = _mahalanobis(t[0], t[1], t[10], t[11], t[12], t[13])
+            if d2 > gate:
+                d2 = gate
+            fit[i] += d2
+            ll[i] += -0.5 * d2 - LOG_2PI - 0.5 * math.log(det)
+    return fit, ll
+
+
+@njit(cache=True)
+def ekf_update(
+    mean: np.ndarray, cov: np.ndarray, poses: np.ndarray, z: np.ndarray, r: np.ndarray, gated: bool, gate: float
+):
+    """Landmark EKF update of every (particle, landmark) pair (eqs. 16-21), Joseph-form covariance.
+
+    Returns the posterior mean (M, K, 2) and covariance (M, K, 2, 2), the innovation (M, K, 2), S and
+    Hf Σ Hfᵀ (M, K, 2, 2), and which pairs were fused: with ``gated``, those with d² <= ``gate``
+    (the others keep their prior); without, all.
+    """
+    m, k = mean.shape[0], mean.shape[1]
+    new_mean = np.empty((m, k, 2))
+    new_cov = np.empty((m, k, 2, 2))
+    innov = np.empty((m, k, 2))
+    s_out = np.empty((m, k, 2, 2))
+    hph = np.empty((m, k, 2, 2))
+    fused = np.empty((m, k), dtype=np.bool_)
+    for i in range(m):
+        for q in range(k):
+            c = cov[i, q]
+            v0, v1, h00, h01, h10, h11, p00, p01, p10, p11, s00, s01, s10, s11 = _innovation(
+                poses[i], z[q], mean[i, q], c, r
+            )
+            d2, _, i00, i01, i10, i11 = _mahalanobis(v0, v1, s00, s01, s10, s11)
+            innov[i, q, 0], innov[i, q, 1] = v0, v1
+            s_out[i, q, 0, 0], s_out[i, q, 0, 1], s_out[i, q, 1, 0], s_out[i, q, 1, 1] = s00, s01, s10, s11
+            hph[i, q, 0, 0], hph[i, q, 0, 1], hph[i, q, 1, 0], hph[i, q, 1, 1] = p00, p01, p10, p11
+            ok = d2 <= gate or not gated
+            fused[i, q] = ok
+            if not ok:
+                new_mean[i, q] = mean[i, q]
+                new_cov[i, q] = c
+                continue
+            b00 = c[0, 0] * h00 + c[0, 1] * h01  # B = Σ Hfᵀ
+            b01 = c[0, 0] * h10 + c[0, 1] * h11
+            b10 = c[1, 0] * h00 + c[1, 1] * h01
+            b11 = c[1, 0] * h10 + c[1, 1] * h11
+            g00 = b00 * i00 + b01 * i10  # W = Σ Hfᵀ S⁻¹ (eq. 19)
+            g01 = b00 * i01 + b01 * i11
+            g10 = b10 * i00 + b11 * i10
+            g11 = b10 * i01 + b11 * i11
+            new_mean[i, q, 0] = mean[i, q, 0] + g00 * v0 + g01 * v1  # eq. 20
+            new_mean[i, q, 1] = mean[i, q, 1] + g10 * v0 + g11 * v1
+            e00 = 1.0 - (g00 * h00 + g01 * h10)  # I - W Hf
+            e01 = -(g00 * h01 + g01 * h11)
+            e10 = -(g10 * h00 + g11 * h10)
+            e11 = 1.0 - (g10 * h01 + g11 * h11)
+            f00 = e00 * c[0, 0] + e01 * c[1, 0]  # (I - W Hf) Σ
+            f01 = e00 * c[0, 1] + e01 * c[1, 1]
+            f10 = e10 * c[0, 0] + e11 * c[1, 0]
+            f11 = e10 * c[0, 1] + e11 * c[1, 1]
+            q00 = g00 * r[0, 0] + g01 * r[1, 0]  # W R
+            q01 = g00 * r[0, 1] + g01 * r[1, 1]
+            q10 = g10 * r[0, 0] + g11 * r[1, 0]
+            q11 = g10 * r[0, 1] + g11 * r[1, 1]
+            n00 = f00 * e00 + f01 * e01 + q00 * g00 + q01 * g01  # eq. 21, Joseph form
+            n01 = f00 * e10 + f01 * e11 + q00 * g10 + q01 * g11
+            n10 = f10 * e00 + f11 * e01 + q10 * g00 + q11 * g01
+            n11 = f10 * e10 + f11 * e11 + q10 * g10 + q11 * g11
+            sym = 0.5 * (n01 + n10)
+            new_cov[i, q, 0, 0], new_cov[i, q, 0, 1], new_cov[i, q, 1, 0], new_cov[i, q, 1, 1] = n00, sym, sym, n11
+    return new_mean, new_cov, innov, s_out, hph, fused
+
+
+@njit(cache=True)
+def predict_with_covariance(
+    poses: np.ndarray, pv: np.ndarray, u0: float, u1: float, q: np.ndarray, model: int, wheelbase: float, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Noise-free move and motion covariance Pv ← Gv Pv Gvᵀ + Gu Q Guᵀ per particle (FastSLAM 2.0, PSO).
+
+    The Jacobians are those of ``models.bicycle_jacobians`` / ``unicycle_jacobians`` at the pose
+    before the move.
+    """
+    m = poses.shape[0]
+    out = np.empty((m, 3))
+    pv_out = np.empty((m, 3, 3))
+    gv = np.eye(3)
+    gu = np.zeros((3, 2))
+    vdt = u0 * dt
+    for i in range(m):
+        phi = poses[i, 2]
+        ang = u1 + phi if model == 0 else phi
+        s, c = math.sin(ang), math.cos(ang)
+        gv[0, 2] = -vdt * s
+        gv[1, 2] = vdt * c
+        gu[0, 0] = dt * c
+        gu[1, 0] = dt * s
+        if model == 0:
+            gu[0, 1] = -vdt * s
+            gu[1, 1] = vdt * c
+            gu[2, 0] = dt * math.sin(u1) / wheelbase
+            gu[2, 1] = vdt * math.cos(u1) / wheelbase
+        else:
+            gu[2, 1] = dt
+        pv_out[i] = gv @ pv[i] @ gv.T + gu @ q @ gu.T
+        _move(poses, out, i, u0, u1, model, wheelbase, dt)
+    return out, pv_out

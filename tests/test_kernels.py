@@ -1,0 +1,73 @@
+"""The compiled kernels against the numpy formulas they replace (models.py), on random inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarmslam.common import kernels as K
+from swarmslam.common.models import bicycle_predict, unicycle_predict, wrap, wrap_scalar
+
+EDGES = [0.0, -0.0, np.pi, -np.pi, 2 * np.pi, -2 * np.pi, 3 * np.pi, 1e-300, -1e-300, np.nan, np.inf, -np.inf]
+
+
+def test_wrap_kernel_and_scalar_equal_numpy_wrap_bit_for_bit():
+    rng = np.random.default_rng(0)
+    near = [np.nextafter(x, s) for x in (np.pi, -np.pi, 2 * np.pi, -2 * np.pi) for s in (-10.0, 10.0)]
+    a = np.concatenate([rng.normal(0, 20, 20000), rng.normal(0, 3, 20000), EDGES, near])
+    with np.errstate(invalid="ignore"):
+        want = wrap(a).view(np.int64)
+    assert np.array_equal(np.array([K.wrap1(float(x)) for x in a]).view(np.int64), want)
+    finite = np.isfinite(a)
+    assert np.array_equal(np.array([wrap_scalar(float(x)) for x in a[finite]]).view(np.int64), want[finite])
+
+
+@pytest.mark.parametrize("model", [0, 1])
+def test_predict_kernels_match_the_numpy_motion_models(model):
+    rng = np.random.default_rng(1)
+    poses = rng.normal(0, 5, (200, 3))
+    poses[:, 2] = wrap(poses[:, 2])
+    normals = rng.standard_normal((200, 2))
+    chol = np.linalg.cholesky(np.array([[0.09, 0.01], [0.01, 0.0027]]))
+    u = np.array([3.0, 0.2])
+    noisy = u + normals @ chol.T
+    if model == 0:
+        want = bicycle_predict(poses, noisy[:, 0], noisy[:, 1], 4.0, 0.025)
+        mean = bicycle_predict(poses, u[0], u[1], 4.0, 0.025)
+    else:
+        want = unicycle_predict(poses, noisy[:, 0], noisy[:, 1], 0.025)
+        mean = unicycle_predict(poses, u[0], u[1], 0.025)
+    got = K.predict_noisy(poses, u[0], u[1], normals, chol, model, 4.0, 0.025)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(K.predict_mean(poses, u[0], u[1], model, 4.0, 0.025), mean, rtol=0, atol=1e-12)
+
+
+def test_pose_moments_match_the_weighted_circular_mean_and_covariance():
+    rng = np.random.default_rng(2)
+    poses = np.column_stack([rng.normal(3, 1, 500), rng.normal(-2, 2, 500), wrap(rng.normal(3.1, 0.2, 500))])
+    w = rng.random(500)
+    w /= w.sum()
+    mean, cov = K.pose_moments(poses, w)
+    want = np.array([w @ poses[:, 0], w @ poses[:, 1], np.arctan2(w @ np.sin(poses[:, 2]), w @ np.cos(poses[:, 2]))])
+    d = poses - want
+    d[:, 2] = wrap(d[:, 2])  # headings straddle ±pi: deviations must be wrapped about the mean
+    np.testing.assert_allclose(mean, want, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(cov, (d * w[:, None]).T @ d, rtol=1e-10, atol=1e-14)
+    assert np.array_equal(cov, cov.T)
+
+
+@pytest.mark.parametrize("model", ["bicycle", "unicycle"])
+def test_covariance_prediction_matches_the_numpy_jacobians(model):
+    from swarmslam.common.models import MotionModel
+
+    rng = np.random.default_rng(3)
+    mm = MotionModel(model, 4.0)
+    poses = rng.normal(0, 5, (50, 3))
+    a = rng.normal(size=(50, 3, 3))
+    pv = a @ np.swapaxes(a, -1, -2) * 1e-3
+    q = np.array([[0.09, 0.0], [0.0, 0.0027]])
+    gv, gu = mm.jacobians(poses, 3.0, 0.2, 0.025)
+    want = gv @ pv @ np.swapaxes(gv, -1, -2) + gu @ q @ np.swapaxes(gu, -1, -2)
+    got_poses, got_pv = K.predict_with_covariance(poses, pv, 3.0, 0.2, q, mm.code, 4.0, 0.025)
+    np.testing.assert_allclose(got_pv, want, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(got_poses, mm.predict(poses, 3.0, 0.2, 0.025), rtol=0, atol=1e-12)
