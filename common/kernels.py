@@ -286,3 +286,26 @@ def predict_with_covariance(
         pv_out[i] = gv @ pv[i] @ gv.T + gu @ q @ gu.T
         _move(poses, out, i, u0, u1, model, wheelbase, dt)
     return out, pv_out
+
+
+@njit(cache=True)
+def mixture_moments(mu: np.ndarray, cov: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (K, 2) and covariance (K, 2, 2) of the particles' Gaussian mixture of each landmark:
+    Σ w μ and Σ w (Σ + d dᵀ) with d = μ − mean, from μ (M, K, 2), Σ (M, K, 2, 2) and weights w (M,)."""
+    m, k = mu.shape[0], mu.shape[1]
+    mean = np.zeros((k, 2))
+    out = np.zeros((k, 2, 2))
+    for i in range(m):
+        for q in range(k):
+            mean[q, 0] += w[i] * mu[i, q, 0]
+            mean[q, 1] += w[i] * mu[i, q, 1]
+    for i in range(m):
+        wi = w[i]
+        for q in range(k):
+            d0 = mu[i, q, 0] - mean[q, 0]
+            d1 = mu[i, q, 1] - mean[q, 1]
+            out[q, 0, 0] += wi * (cov[i, q, 0, 0] + d0 * d0)
+            out[q, 0, 1] += wi * (cov[i, q, 0, 1] + d0 * d1)
+            out[q, 1, 0] += wi * (cov[i, q, 1, 0] + d1 * d0)
+            out[q, 1, 1] += wi * (cov[i, q, 1, 1] + d1 * d1)
+    return mean, out

@@ -71,3 +71,46 @@ def test_covariance_prediction_matches_the_numpy_jacobians(model):
     got_poses, got_pv = K.predict_with_covariance(poses, pv, 3.0, 0.2, q, mm.code, 4.0, 0.025)
     np.testing.assert_allclose(got_pv, want, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(got_poses, mm.predict(poses, 3.0, 0.2, 0.025), rtol=0, atol=1e-12)
+
+
+def test_mixture_moments_match_the_einsum_formula():
+    rng = np.random.default_rng(4)
+    mu = rng.normal(size=(300, 7, 2))
+    a = rng.normal(size=(300, 7, 2, 2))
+    cov = a @ np.swapaxes(a, -1, -2)
+    w = rng.random(300)
+    w /= w.sum()
+    mean, c = K.mixture_moments(mu, cov, w)
+    want = np.einsum("m,mkd->kd", w, mu)
+    d = mu - want
+    np.testing.assert_allclose(mean, want, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(
+        c, np.einsum("m,mkij->kij", w, cov) + np.einsum("m,mki,mkj->kij", w, d, d), rtol=1e-12, atol=1e-14
+    )
+
+
+def test_lazy_resampling_gives_exactly_the_eager_copies():
+    """LandmarkMaps applies resamplings when a landmark is next touched: same values as copying at once."""
+    from swarmslam.services.mapper import step
+
+    rng = np.random.default_rng(5)
+    m, n = 20, 12
+    lazy = step.LandmarkMaps(m)
+    means = rng.normal(size=(m, n, 2))
+    a = rng.normal(size=(m, n, 2, 2))
+    covs = a @ np.swapaxes(a, -1, -2)
+    lazy.insert(np.arange(n), means, covs)
+    eager_m, eager_c = means.copy(), covs.copy()
+    for scan in range(3 * step.HISTORY + 5):
+        anc = np.sort(rng.integers(0, m, m))
+        lazy.reorder(anc)
+        eager_m, eager_c = eager_m[anc], eager_c[anc]
+        touched = rng.choice(n, size=rng.integers(0, 4), replace=False)
+        if len(touched):
+            got_m, got_c = lazy.gather(touched)
+            assert np.array_equal(got_m, eager_m[:, touched]) and np.array_equal(got_c, eager_c[:, touched])
+        if scan % 17 == 0:  # a new landmark joins mid-history
+            mu, c = rng.normal(size=(m, 1, 2)), np.broadcast_to(np.eye(2), (m, 1, 2, 2))
+            lazy.insert(np.array([100 + scan]), mu, c)
+            eager_m, eager_c = np.concatenate([eager_m, mu], 1), np.concatenate([eager_c, c], 1)
+    assert np.array_equal(lazy.means[:, : lazy.size], eager_m) and np.array_equal(lazy.covs[:, : lazy.size], eager_c)

@@ -3,37 +3,77 @@
 means (M, C, 2) and covariances (M, C, 2, 2) with C >= the landmarks seen so far (capacity
 doubles as needed); ``slot`` maps a landmark id to its column. Data association is known, so
 every particle has seen the same landmarks and one slot table serves all particles. Resampling
-reorders rows by ancestor index (a copy: no two particles ever share memory).
+reorders rows by ancestor index, lazily (``LandmarkMaps``); no two particles ever share memory.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from swarmslam.common import kernels as K
 from swarmslam.common.models import inverse_observe
 from swarmslam.services.mapper.ekf import EkfUpdate, ekf_update
 
 KNOWN_MAP_VARIANCE = 1e-10  # m², "negligible": the known-map mode measures the pose filter alone
 
 
-@dataclass
-class LandmarkMaps:
-    particles: int
-    means: np.ndarray = field(init=False)
-    covs: np.ndarray = field(init=False)
-    slot: dict[int, int] = field(default_factory=dict)
-    ids: list[int] = field(default_factory=list)
+HISTORY = 32  # resamplings remembered before every column is brought up to date at once
 
-    def __post_init__(self) -> None:
-        self.means = np.zeros((self.particles, 16, 2))
-        self.covs = np.zeros((self.particles, 16, 2, 2))
+
+class LandmarkMaps:
+    """Every particle's landmark EKFs: means (M, C, 2), covariances (M, C, 2, 2), one slot table.
+
+    **Lazy resampling.** ``reorder`` does not copy the maps: it appends the ancestor indices to a
+    history, and a column (landmark) is brought up to date only when it is next read or written,
+    through the composition of the ancestor arrays since it was last current (row i now is row
+    a_g[a_g+1[... a_now-1[i]]] of generation g). A scan so costs what its re-observed landmarks cost,
+    not the whole map's copy; every ``HISTORY`` resamplings all columns are brought up to date
+    (one full copy) so the history stays short. The values are exactly those an eager copy gives.
+    ``means`` and ``covs`` as attributes are always current.
+    """
+
+    def __init__(self, particles: int, capacity: int = 16) -> None:
+        self.particles = particles
+        self.slot: dict[int, int] = {}
+        self.ids: list[int] = []
+        self._set_arrays(np.zeros((particles, capacity, 2)), np.zeros((particles, capacity, 2, 2)))
+
+    def _set_arrays(self, means: np.ndarray, covs: np.ndarray) -> None:
+        self._means, self._covs = means, covs
+        self._history: list[np.ndarray] = []
+        self._base = 0  # resampling count of _history[0]
+        self._gen = np.zeros(means.shape[1], dtype=np.int64)  # resampling count each column is current at
+
+    @property
+    def means(self) -> np.ndarray:
+        self._bring_all()
+        return self._means
+
+    @means.setter
+    def means(self, value: np.ndarray) -> None:
+        self._bring_all()
+        self._set_arrays(value, self._covs if self._covs.shape[1] == value.shape[1] else np.zeros(value.shape + (2,)))
+
+    @property
+    def covs(self) -> np.ndarray:
+        self._bring_all()
+        return self._covs
+
+    @covs.setter
+    def covs(self, value: np.ndarray) -> None:
+        self._bring_all()
+        self._set_arrays(self._means, value)
 
     @property
     def size(self) -> int:
         return len(self.ids)
+
+    @property
+    def generation(self) -> int:
+        """Resamplings so far."""
+        return self._base + len(self._history)
 
     def split(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Row indices of ``ids`` already in the map and of the new ones, in scan order."""
@@ -44,20 +84,46 @@ class LandmarkMaps:
     def slots(self, ids: np.ndarray) -> np.ndarray:
         return np.array([self.slot[int(i)] for i in ids], dtype=np.int64)
 
+    def _bring(self, cols: np.ndarray) -> None:
+        """Apply the pending resamplings to columns ``cols`` (lazy resampling, class docstring)."""
+        now = self.generation
+        stale = np.unique(cols[self._gen[cols] < now])
+        if not len(stale):
+            return
+        rows = np.arange(self.particles)
+        g = now
+        for gen in np.unique(self._gen[stale])[::-1]:  # newest first: compose the ancestors walking back
+            while g > gen:
+                rows = self._history[g - 1 - self._base][rows]
+                g -= 1
+            cs = stale[self._gen[stale] == gen]
+            self._means[:, cs] = self._means[rows[:, None], cs[None, :]]
+            self._covs[:, cs] = self._covs[rows[:, None], cs[None, :]]
+        self._gen[stale] = now
+
+    def _bring_all(self) -> None:
+        if self._history:
+            self._bring(np.arange(self.size, dtype=np.int64))
+            self._base, self._history = self.generation, []
+            self._gen[:] = self._base
+
     def gather(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every particle's mean (M, K, 2) and covariance (M, K, 2, 2) of landmarks ``ids``."""
         s = self.slots(ids)
-        return self.means[:, s], self.covs[:, s]
+        self._bring(s)
+        return self._means[:, s], self._covs[:, s]
 
     def _grow(self, n: int) -> None:
-        cap = self.means.shape[1]
+        cap = self._means.shape[1]
         if self.size + n <= cap:
             return
         new_cap = max(2 * cap, self.size + n)
         means = np.zeros((self.particles, new_cap, 2))
         covs = np.zeros((self.particles, new_cap, 2, 2))
-        means[:, :cap], covs[:, :cap] = self.means, self.covs
-        self.means, self.covs = means, covs
+        means[:, :cap], covs[:, :cap] = self._means, self._covs
+        gen = np.full(new_cap, self.generation, dtype=np.int64)
+        gen[:cap] = self._gen
+        self._means, self._covs, self._gen = means, covs, gen
 
     def insert(self, ids: np.ndarray, means: np.ndarray, covs: np.ndarray) -> None:
         """Add landmarks ``ids`` with per-particle means (M, n, 2) and covariances (M, n, 2, 2)."""
@@ -66,8 +132,9 @@ class LandmarkMaps:
         for j, lid in enumerate(ids):
             self.slot[int(lid)] = start + j
             self.ids.append(int(lid))
-        self.means[:, start : start + len(ids)] = means
-        self.covs[:, start : start + len(ids)] = covs
+        self._means[:, start : start + len(ids)] = means
+        self._covs[:, start : start + len(ids)] = covs
+        self._gen[start : start + len(ids)] = self.generation
 
     def add_observed(self, ids: np.ndarray, poses: np.ndarray, z: np.ndarray, r: np.ndarray) -> None:
         """Initialise new landmarks from measurements z (n, 2) seen from poses (M, 3) (Bailey's add_feature)."""
@@ -87,23 +154,22 @@ class LandmarkMaps:
         """EKF-update landmarks ``ids`` of every particle with measurements z (K, 2) from poses (M, 3);
         with ``gate``, outlier pairs keep their prior (``ekf_update``)."""
         s = self.slots(ids)
-        upd = ekf_update(self.means[:, s], self.covs[:, s], poses, z, r, gate)
-        self.means[:, s] = upd.mean
-        self.covs[:, s] = upd.cov
+        self._bring(s)
+        upd = ekf_update(self._means[:, s], self._covs[:, s], poses, z, r, gate)
+        self._means[:, s] = upd.mean
+        self._covs[:, s] = upd.cov
         return upd
 
     def reorder(self, ancestors: np.ndarray) -> None:
-        """Resample: particle i's maps become copies of particle ancestors[i]'s."""
-        self.means = self.means[ancestors]
-        self.covs = self.covs[ancestors]
+        """Resample: particle i's maps become copies of particle ancestors[i]'s (applied lazily)."""
+        self._history.append(np.array(ancestors, dtype=np.int64))
+        if len(self._history) >= HISTORY:
+            self._bring_all()
 
     def estimate(self, ids: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Weighted mixture mean (K, 2) and covariance (K, 2, 2) of landmarks ``ids`` over particles."""
         mu, cov = self.gather(ids)
-        mean = np.einsum("m,mkd->kd", w, mu)
-        d = mu - mean
-        c = np.einsum("m,mkij->kij", w, cov) + np.einsum("m,mki,mkj->kij", w, d, d)
-        return mean, c
+        return K.mixture_moments(mu, cov, np.ascontiguousarray(w, dtype=np.float64))
 
     def state(self) -> dict[str, Any]:
         n = self.size
