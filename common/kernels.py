@@ -260,20 +260,21 @@ def predict_with_covariance(
     """Noise-free move and motion covariance Pv ← Gv Pv Gvᵀ + Gu Q Guᵀ per particle (FastSLAM 2.0, PSO).
 
     The Jacobians are those of ``models.bicycle_jacobians`` / ``unicycle_jacobians`` at the pose
-    before the move.
+    before the move: Gv is the identity but for column 2 (a, b, 1), Gu is 3x2; the products are
+    written out (numba's ``@`` calls BLAS, slow for 3x3).
     """
     m = poses.shape[0]
     out = np.empty((m, 3))
     pv_out = np.empty((m, 3, 3))
-    gv = np.eye(3)
-    gu = np.zeros((3, 2))
     vdt = u0 * dt
+    gu = np.zeros((3, 2))
+    t = np.empty((3, 2))
+    a_ = np.empty((3, 3))
     for i in range(m):
         phi = poses[i, 2]
         ang = u1 + phi if model == 0 else phi
         s, c = math.sin(ang), math.cos(ang)
-        gv[0, 2] = -vdt * s
-        gv[1, 2] = vdt * c
+        ga, gb = -vdt * s, vdt * c
         gu[0, 0] = dt * c
         gu[1, 0] = dt * s
         if model == 0:
@@ -283,7 +284,18 @@ def predict_with_covariance(
             gu[2, 1] = vdt * math.cos(u1) / wheelbase
         else:
             gu[2, 1] = dt
-        pv_out[i] = gv @ pv[i] @ gv.T + gu @ q @ gu.T
+        p = pv[i]
+        for j in range(3):  # A = Gv P
+            a_[0, j] = p[0, j] + ga * p[2, j]
+            a_[1, j] = p[1, j] + gb * p[2, j]
+            a_[2, j] = p[2, j]
+        for r in range(3):  # T = Gu Q
+            t[r, 0] = gu[r, 0] * q[0, 0] + gu[r, 1] * q[1, 0]
+            t[r, 1] = gu[r, 0] * q[0, 1] + gu[r, 1] * q[1, 1]
+        for r in range(3):  # A Gvᵀ + T Guᵀ
+            pv_out[i, r, 0] = a_[r, 0] + ga * a_[r, 2] + t[r, 0] * gu[0, 0] + t[r, 1] * gu[0, 1]
+            pv_out[i, r, 1] = a_[r, 1] + gb * a_[r, 2] + t[r, 0] * gu[1, 0] + t[r, 1] * gu[1, 1]
+            pv_out[i, r, 2] = a_[r, 2] + t[r, 0] * gu[2, 0] + t[r, 1] * gu[2, 1]
         _move(poses, out, i, u0, u1, model, wheelbase, dt)
     return out, pv_out
 
