@@ -321,3 +321,21 @@ def mixture_moments(mu: np.ndarray, cov: np.ndarray, w: np.ndarray) -> tuple[np.
             out[q, 1, 0] += wi * (cov[i, q, 1, 0] + d1 * d0)
             out[q, 1, 1] += wi * (cov[i, q, 1, 1] + d1 * d1)
     return mean, out
+
+
+def warm_up() -> None:
+    """Load every kernel from the on-disk cache (compiling it the first time) on tiny inputs.
+
+    A service calls this before it announces itself ready, so the first scan does not pay the
+    loading (about a second for the first kernel of a process, milliseconds for the others).
+    """
+    poses, w = np.zeros((2, 3)), np.full(2, 0.5)
+    eye2, pv = np.eye(2), np.zeros((2, 3, 3))
+    z, lm, cov = np.array([[5.0, 0.1]]), np.full((2, 1, 2), 3.0), np.broadcast_to(eye2, (2, 1, 2, 2)).copy()
+    predict_noisy(poses, 1.0, 0.0, np.zeros((2, 2)), eye2, 0, 4.0, 0.1)
+    predict_mean(poses, 1.0, 0.0, 0, 4.0, 0.1)
+    predict_with_covariance(poses, pv, 1.0, 0.0, eye2, 0, 4.0, 0.1)
+    pose_moments(poses, w)
+    scan_terms(poses, z, lm, cov, eye2, np.inf)
+    ekf_update(lm, cov, poses, z, eye2, False, np.inf)
+    mixture_moments(lm, cov, w)
