@@ -26,6 +26,7 @@ COMMANDS = [
     "router",
     "experiment",
     "report",
+    "bench",
 ]
 
 

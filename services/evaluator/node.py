@@ -20,7 +20,14 @@ import numpy as np
 
 from swarmslam.common.config import RunConfig
 from swarmslam.common.node import Output
-from swarmslam.services.evaluator.step import ErrorAccumulator, aligned_errors, map_rmse, nees, pose_errors
+from swarmslam.services.evaluator.step import (
+    ErrorAccumulator,
+    MapErrorTracker,
+    aligned_errors,
+    map_rmse,
+    nees,
+    pose_errors,
+)
 
 
 class EvaluatorNode:
@@ -31,6 +38,7 @@ class EvaluatorNode:
     def __init__(self, cfg: RunConfig) -> None:
         self.cfg = cfg
         self.truth_map: dict[int, np.ndarray] | None = None
+        self.map_errors: MapErrorTracker | None = None
         self.r_true: list[float] | None = None
         self.truth: dict[int, np.ndarray | None] = {}  # None: the step has no valid truth
         self.truth_flagged = False  # the source says which steps have a valid truth (real data)
@@ -61,6 +69,7 @@ class EvaluatorNode:
     def handle(self, topic: str, msg: dict[str, Any]) -> list[Output]:
         if topic == "world":
             self.truth_map = {int(i): p for i, p in zip(msg["ids"], msg["landmarks"], strict=True)}
+            self.map_errors = MapErrorTracker(self.truth_map)
             r = msg.get("r_true")
             self.r_true = None if r is None else [float(np.sqrt(r[0, 0])), float(np.degrees(np.sqrt(r[1, 1])))]
         elif topic == "truth":
@@ -129,6 +138,8 @@ class EvaluatorNode:
     def _absorb_map(self, m: dict[str, Any]) -> None:
         for i, mu in zip(m["ids"], m["mean"], strict=True):
             self.map_est[int(i)] = mu
+        assert self.map_errors is not None
+        self.map_errors.update(m["ids"], m["mean"])
         self.last_r = m["r"]
         self.gated += int(m["stats"].get("gated", 0))
 
@@ -143,7 +154,7 @@ class EvaluatorNode:
             "head_err_deg": float(np.degrees(sp["head"])),
             "best_pos_err": sp["best"],
             "nees": sp["nees"],
-            "map_rmse": map_rmse(self.map_est, self.truth_map),
+            "map_rmse": self.map_errors.rmse(),
             "landmarks": len(self.map_est),
         }
 

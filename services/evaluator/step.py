@@ -40,6 +40,33 @@ def map_rmse(est: dict[int, np.ndarray], truth: dict[int, np.ndarray]) -> float 
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
+class MapErrorTracker:
+    """The map RMSE kept up to date landmark by landmark, so a scan costs its own landmarks only.
+
+    Holds each estimated landmark's squared error to its truth and their running sum; a scan's
+    update replaces the terms of the landmarks it holds. ``map_rmse`` recomputes the same figure
+    from scratch (the run's summary uses that); the two agree to round-off.
+    """
+
+    def __init__(self, truth: dict[int, np.ndarray]) -> None:
+        self.truth = truth
+        self.sq: dict[int, float] = {}
+        self.total = 0.0
+
+    def update(self, ids: np.ndarray, means: np.ndarray) -> None:
+        for i, mu in zip(ids.tolist(), means.tolist(), strict=True):
+            t = self.truth.get(i)
+            if t is None:
+                continue
+            dx, dy = mu[0] - float(t[0]), mu[1] - float(t[1])
+            sq = dx * dx + dy * dy
+            self.total += sq - self.sq.get(i, 0.0)
+            self.sq[i] = sq
+
+    def rmse(self) -> float | None:
+        return math.sqrt(max(self.total, 0.0) / len(self.sq)) if self.sq else None
+
+
 @dataclass
 class ErrorAccumulator:
     """Running sums for RMSE over steps and NEES over scans."""
