@@ -98,3 +98,17 @@ def test_fastslam2_proposal_is_kalman_update_of_pose():
     np.testing.assert_allclose(cov[0], (np.eye(3) - k @ hv) @ pv[0], rtol=1e-8, atol=1e-14)
     assert np.isfinite(scan_loglik(mean, obs)).all()
     assert FilterConfig().resample_fraction == 0.75
+
+
+def test_slot_table_lookups_follow_inserts_in_any_order():
+    maps = LandmarkMaps(2)
+    rng = np.random.default_rng(7)
+    ids = rng.permutation(np.arange(0, 4000, 7))
+    for chunk in np.array_split(ids, 40):
+        maps.insert(chunk, np.zeros((2, len(chunk), 2)), np.zeros((2, len(chunk), 2, 2)))
+    probe = rng.choice(ids, 50)
+    assert maps.slots(probe).tolist() == [maps.slot[int(i)] for i in probe]
+    known, new = maps.split(np.array([7, 8, 14, 3999, 21]))
+    assert known.tolist() == [0, 2, 4] and new.tolist() == [1, 3]
+    with pytest.raises(KeyError):
+        maps.slots(np.array([8]))

@@ -38,6 +38,8 @@ class LandmarkMaps:
         self.particles = particles
         self.slot: dict[int, int] = {}
         self.ids: list[int] = []
+        self._sorted_ids = np.zeros(0, dtype=np.int64)  # the slot table as sorted arrays, for lookups
+        self._sorted_slots = np.zeros(0, dtype=np.int64)
         self._set_arrays(np.zeros((particles, capacity, 2)), np.zeros((particles, capacity, 2, 2)))
 
     def _set_arrays(self, means: np.ndarray, covs: np.ndarray) -> None:
@@ -75,14 +77,24 @@ class LandmarkMaps:
         """Resamplings so far."""
         return self._base + len(self._history)
 
+    def _lookup(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Slot of each id (meaningless where not found) and which ids the map holds, vectorised."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if not len(self._sorted_ids):
+            return np.zeros(len(ids), dtype=np.int64), np.zeros(len(ids), dtype=bool)
+        pos = np.minimum(np.searchsorted(self._sorted_ids, ids), len(self._sorted_ids) - 1)
+        return self._sorted_slots[pos], self._sorted_ids[pos] == ids
+
     def split(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Row indices of ``ids`` already in the map and of the new ones, in scan order."""
-        known = np.array([i for i, lid in enumerate(ids) if int(lid) in self.slot], dtype=np.int64)
-        new = np.array([i for i, lid in enumerate(ids) if int(lid) not in self.slot], dtype=np.int64)
-        return known, new
+        _, found = self._lookup(ids)
+        return np.flatnonzero(found), np.flatnonzero(~found)
 
     def slots(self, ids: np.ndarray) -> np.ndarray:
-        return np.array([self.slot[int(i)] for i in ids], dtype=np.int64)
+        s, found = self._lookup(ids)
+        if not found.all():
+            raise KeyError(int(np.asarray(ids)[~found][0]))
+        return s
 
     def _bring(self, cols: np.ndarray) -> None:
         """Apply the pending resamplings to columns ``cols`` (lazy resampling, class docstring)."""
@@ -129,9 +141,21 @@ class LandmarkMaps:
         """Add landmarks ``ids`` with per-particle means (M, n, 2) and covariances (M, n, 2, 2)."""
         self._grow(len(ids))
         start = self.size
-        for j, lid in enumerate(ids):
-            self.slot[int(lid)] = start + j
-            self.ids.append(int(lid))
+        new = np.asarray(ids, dtype=np.int64)
+        _, present = self._lookup(new)
+        for j, lid in enumerate(new.tolist()):
+            self.slot[lid] = start + j
+            self.ids.append(lid)
+        if present.any() or len(np.unique(new)) < len(new):  # ids seen again: rebuild from the dict
+            keys = np.fromiter(self.slot.keys(), dtype=np.int64, count=len(self.slot))
+            vals = np.fromiter(self.slot.values(), dtype=np.int64, count=len(self.slot))
+            order = np.argsort(keys)
+            self._sorted_ids, self._sorted_slots = keys[order], vals[order]
+        else:  # the usual case: merge the new ids into the sorted table
+            order = np.argsort(new)
+            pos = np.searchsorted(self._sorted_ids, new[order])
+            self._sorted_ids = np.insert(self._sorted_ids, pos, new[order])
+            self._sorted_slots = np.insert(self._sorted_slots, pos, start + order)
         self._means[:, start : start + len(ids)] = means
         self._covs[:, start : start + len(ids)] = covs
         self._gen[start : start + len(ids)] = self.generation
