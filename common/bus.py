@@ -8,6 +8,9 @@
   drops the oldest instead and can never stall the pipeline.
 - Keys: ``swarmslam/<run>/<topic>``; service status under ``swarmslam/<run>/status/<service>``;
   liveliness tokens ``swarmslam/<run>/alive/<service>``.
+- Queries (request/response, e.g. the recorder's history for a resumed service): a queryable with
+  a FIFO handler that its owner polls from its own loop, and ``query`` that collects every reply
+  (consolidation off, so replies on the same key are all kept).
 """
 
 from __future__ import annotations
@@ -115,6 +118,26 @@ class Bus:
                         self.dropped += 1
                     except queue.Empty:
                         pass
+
+    # -- queries ------------------------------------------------------------------------------
+    def declare_queryable(self, topic: str) -> Any:
+        """A queryable on ``swarmslam/<run>/<topic>``; poll it with ``try_recv()``, reply, then ``drop()``."""
+        q = self.session.declare_queryable(key(self.run_id, topic))
+        self._subscribers.append(q)
+        return q
+
+    def query(self, topic: str, payload: bytes, timeout: float) -> list[bytes]:
+        """Every reply's payload to a query on ``topic``; [] when nobody answers. Raises RuntimeError
+        when a queryable replied with an error."""
+        replies = self.session.get(
+            key(self.run_id, topic), payload=payload, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout
+        )
+        out: list[bytes] = []
+        for r in replies:
+            if r.ok is None:
+                raise RuntimeError(f"query {topic}: {r.err.payload.to_bytes().decode(errors='replace')}")
+            out.append(r.ok.payload.to_bytes())
+        return out
 
     # -- liveliness ---------------------------------------------------------------------------
     def declare_alive(self, name: str | None = None) -> None:

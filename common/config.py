@@ -122,15 +122,30 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
+DEFAULT_KEYFRAME_EVERY = 50
+
+
 @dataclass(frozen=True)
 class RunConfig:
-    """One run: its id, seed, world source, scenario and filter."""
+    """One run: its id, seed, world source, scenario, filter, and how often state keyframes are taken.
+
+    ``keyframe_every`` K: the pose filter and the mapper publish their whole state after every
+    K-th scan (``keyframe/<service>``, services/resume.py), so that a restarted one resumes there;
+    0 publishes none. Keyframes are outputs (replay recomputes them byte for byte), so K is part of
+    the configuration. A configuration without the field (recorded before keyframes existed) reads
+    as 0, so such recordings still reprocess to the same bytes.
+    """
 
     run_id: str = "run"
     seed: int = 1
     world: str = "default"
     scenario: Scenario = field(default_factory=Scenario)
     filter: FilterConfig = field(default_factory=FilterConfig)
+    keyframe_every: int = DEFAULT_KEYFRAME_EVERY
+
+    def __post_init__(self) -> None:
+        if self.keyframe_every < 0:
+            raise ValueError(f"keyframe_every must be >= 0 (0: no keyframes), not {self.keyframe_every}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -147,6 +162,7 @@ class RunConfig:
             world=str(d.get("world", "default")),
             scenario=Scenario(**sc),
             filter=FilterConfig(**fc),
+            keyframe_every=int(d.get("keyframe_every", 0)),
         )
 
     def to_json(self) -> str:

@@ -101,12 +101,36 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "summary": {"summary": D},
     # every service -> supervisor, recorder
     "status": {"service": S, "state": S, "scan": I, "counters": D, "detail": S},
+    # pose filter, mapper -> recorder, on keyframe/<service>: the node's whole state right after
+    # scan ``scan`` (services/resume.py). ``inputs``: input topic -> sequence number of the last
+    # message of that topic the state has consumed (topics absent are replayed whole on resume);
+    # ``sent``: output topic -> messages the node had produced before this keyframe; ``state``: the
+    # node's arrays and counters (its module docstring lists them; its ``restore`` checks them).
+    "keyframe": {"service": S, "scan": I, "step": I, "t": F, "inputs": D, "sent": D, "state": D},
 }
 
 # Topics whose bytes must be reproduced by replay (simulator inputs are copied, not recomputed).
 OUTPUT_TOPICS = ("map_prior", "particles", "pose", "map", "metrics", "summary")
 INPUT_TOPICS = ("world", "control", "truth", "scan", "end")
+# State keyframes (RunConfig.keyframe_every): recomputed by replay like the outputs, byte for byte.
+KEYFRAME_PREFIX = "keyframe/"
+KEYFRAME_TOPICS = ("keyframe/pose_filter", "keyframe/mapper")
+RECOMPUTED_TOPICS = OUTPUT_TOPICS + KEYFRAME_TOPICS
 MAX_SIZE = 10_000_000  # no array dimension may claim more than this
+
+
+def keyframe_topic(service: str) -> str:
+    """The topic a service publishes its state keyframes on."""
+    return KEYFRAME_PREFIX + service
+
+
+def schema_of(topic: str) -> str:
+    """The schema a topic's messages follow: ``status/<service>`` -> status, ``keyframe/<service>`` -> keyframe."""
+    if topic.startswith("status/"):
+        return "status"
+    if topic.startswith(KEYFRAME_PREFIX):
+        return "keyframe"
+    return topic
 
 
 class MessageError(ValueError):

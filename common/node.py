@@ -5,6 +5,9 @@ A node consumes decoded messages (``handle``) and returns the messages it produc
 buffer their inputs by step or scan number, so arrival order across topics never changes their
 outputs (DESIGN.md §3). The same nodes run over Zenoh (``swarmslam.common.bus``) and in one
 process offline (``swarmslam.services.offline``).
+
+A node that can be resumed (:class:`Resumable`: the pose filter and the mapper) also outputs
+state keyframes and restores one (services/resume.py).
 """
 
 from __future__ import annotations
@@ -71,3 +74,42 @@ class Stamper:
         seq = self.sent.get(topic, 0)
         self.sent[topic] = seq + 1
         return {"seq": seq, **payload}
+
+
+class Resumable(Node, Protocol):
+    """A node that publishes keyframes on ``keyframe/<name>`` and can continue from one.
+
+    ``restore(keyframe)`` is called on a fresh node after it has handled the world message; it
+    returns the output counts (topic -> messages produced so far) its transport stamps on from.
+    """
+
+    def restore(self, keyframe: dict[str, Any]) -> dict[str, int]: ...
+
+
+def count_outputs(sent: dict[str, int], outs: list[Output]) -> list[Output]:
+    """Add ``outs`` to the per-topic counts ``sent`` (in place); return ``outs``.
+
+    Nodes count their own outputs so that a keyframe can say how many messages came before it:
+    the transport's sequence numbers of a resumed node continue from there.
+    """
+    for topic, _ in outs:
+        sent[topic] = sent.get(topic, 0) + 1
+    return outs
+
+
+def sent_with(sent: dict[str, int], outs: list[Output]) -> dict[str, int]:
+    """A copy of the counts ``sent`` with ``outs`` added: the counts at a point inside a handle call."""
+    total = dict(sent)
+    count_outputs(total, outs)
+    return total
+
+
+def counts(keyframe: dict[str, Any], name: str, topics: tuple[str, ...]) -> dict[str, int]:
+    """A keyframe's ``inputs`` or ``sent`` map, checked: only ``topics``, non-negative integers."""
+    raw = keyframe[name]
+    out: dict[str, int] = {}
+    for k, v in raw.items():
+        if k not in topics or isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise InputError(f"keyframe field {name!r} names {k!r}: {v!r}, not a count for one of {topics}")
+        out[k] = v
+    return out

@@ -12,7 +12,7 @@ import json
 import struct
 import time
 import warnings
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -112,11 +112,18 @@ class Recording:
         return [m for m in self.messages if m.topic == topic]
 
 
-def read_recording(path: str | Path, topics: Iterable[str] | None = None, warn: bool = True) -> Recording:
+def read_recording(
+    path: str | Path,
+    topics: Iterable[str] | None = None,
+    warn: bool = True,
+    select: Callable[[str, int], bool] | None = None,
+) -> Recording:
     """Read a recording linearly; a truncated or damaged file is read up to its last complete chunk.
 
     ``topics`` keeps only those channels' messages (the rest are parsed and dropped, which saves
-    memory when only the inputs are needed). ``salvaged_bytes`` is where the last complete record
+    memory when only the inputs are needed); ``select(topic, sequence)``, if given, keeps only the
+    messages it returns True for, among those (a resume needs only the messages after a keyframe,
+    services/resume.py). ``salvaged_bytes`` is where the last complete record
     ends, ``complete`` is False when the read stopped before the footer; then a SalvageWarning
     says how many messages and bytes were kept. Raises NotMcapError (a ValueError) for a file that
     is not MCAP, including an empty one, and FileNotFoundError for a missing one.
@@ -147,7 +154,7 @@ def read_recording(path: str | Path, topics: Iterable[str] | None = None, warn: 
                 if isinstance(r, Message):
                     topic = channels[r.channel_id]
                     seen += 1
-                    if keep is None or topic in keep:
+                    if (keep is None or topic in keep) and (select is None or select(topic, r.sequence)):
                         out.append(RecordedMessage(topic, r.sequence, r.log_time, bytes(r.data)))
                 elif isinstance(r, Channel):
                     channels[r.id] = r.topic

@@ -6,6 +6,13 @@ codes: a service that dies or fails stops the run within a fraction of a second,
 stopped cleanly (the recorder finishes its file), and the launcher names the culprit. At the end
 it accounts for every message (sent by each publisher against received by each subscriber)
 and writes ``summary.json``.
+
+With ``restart`` (``swarmslam run --restart-on-failure``: the pose filter and the mapper) a
+failure of one of those services does not stop the run: the launcher makes sure the process is
+gone, starts it again with ``--resume`` (it continues from its last keyframe with the history the
+recorder holds, services/resume.py) and records the restart (``restarts`` in the summary, with
+the time from detection to the resumed service's ``resumed`` status). A second failure of the same
+service (``max_restarts``), or a failure of any other service, stops the run as before.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,7 +54,10 @@ PUBLISHERS = {
     "pose": "pose_filter",
     "metrics": "evaluator",
     "summary": "evaluator",
+    "keyframe/pose_filter": "pose_filter",
+    "keyframe/mapper": "mapper",
 }
+RESTARTABLE = ("pose_filter", "mapper")  # the services that can resume from a keyframe
 
 
 BEST_EFFORT_GRACE_S = 15.0
@@ -96,7 +107,17 @@ def account(statuses: dict[str, dict[str, Any]], source: str = "sim") -> tuple[i
 class Launcher:
     """Start services, watch them, stop them; one instance per run."""
 
-    def __init__(self, cfg: RunConfig, out_dir: Path, verbose: bool = False) -> None:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        out_dir: Path,
+        verbose: bool = False,
+        restart: Collection[str] = (),
+        max_restarts: int = 1,
+    ) -> None:
+        unknown = set(restart) - set(RESTARTABLE)
+        if unknown:
+            raise ValueError(f"only {', '.join(RESTARTABLE)} can be restarted, not {', '.join(sorted(unknown))}")
         self.cfg = cfg
         self.out = out_dir
         self.out.mkdir(parents=True, exist_ok=True)
@@ -115,6 +136,11 @@ class Launcher:
         self.hub.subscribe(["status/*", "summary"])
         self.logs: dict[str, Path] = {}
         self.best_effort: set[str] = set()
+        self.argv: dict[str, list[str]] = {}
+        self.restart = frozenset(restart)
+        self.max_restarts = max_restarts
+        self.restarts: list[dict[str, Any]] = []  # one entry per restart, in order
+        self.t0 = time.monotonic()
 
     def _on_alive(self, name: str, up: bool) -> None:
         self.alive[name] = up
@@ -125,6 +151,10 @@ class Launcher:
         """Start ``swarmslam <argv>`` as service ``name``; a best-effort one (the monitor) may fail alone."""
         if best_effort:
             self.best_effort.add(name)
+        self.argv[name] = list(argv)
+        self._spawn(name, argv, append_log=False)
+
+    def _spawn(self, name: str, argv: list[str], append_log: bool) -> None:
         cmd = [
             sys.executable,
             "-m",
@@ -140,8 +170,44 @@ class Launcher:
         logf = self.out / f"{name}.log"
         self.logs[name] = logf
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-        with open(logf, "wb") as f:  # the child keeps its own copy of the descriptor
+        with open(logf, "ab" if append_log else "wb") as f:  # the child keeps its own copy of the descriptor
+            if append_log:
+                f.write(f"\n---- launcher: restarting {name} with --resume ----\n".encode())
+                f.flush()
             self.procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+
+    def _restart(self, name: str, reason: str) -> None:
+        """Make sure ``name``'s process and liveliness token are gone, then start it with ``--resume``."""
+        p = self.procs[name]
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+        deadline = time.monotonic() + 5.0
+        while self.alive.get(name) and time.monotonic() < deadline:  # its token's DELETE is still on the way
+            time.sleep(0.01)
+        self._drain_bus()  # its last statuses, before they could be taken for its successor's
+        stale = []
+        while not self.events.empty():  # events of the dead process must not fail its successor
+            ev = self.events.get()
+            if ev[1] != name:
+                stale.append(ev)
+        for ev in stale:
+            self.events.put(ev)
+        st = self.statuses.get(name, {})
+        entry = {
+            "service": name,
+            "reason": reason,
+            "exit_code": p.returncode,
+            "last_scan": st.get("scan"),
+            "detected_at_s": round(time.monotonic() - self.t0, 3),
+            "detected_unix": time.time(),
+            "resumed_after_s": None,
+            "resumed_unix": None,
+            "keyframe_scan": None,
+        }
+        self.restarts.append(entry)
+        log.warning("launcher: %s; restarting it with --resume", reason)
+        self._spawn(name, [*self.argv[name], "--resume"], append_log=True)
 
     def _drain_bus(self) -> None:
         while True:
@@ -160,6 +226,22 @@ class Launcher:
                 self.statuses[msg["service"]] = msg
                 if msg["state"] == "failed":
                     self.events.put(("failed", msg["service"]))
+                elif msg["state"] == "resumed":
+                    self._resumed(msg)
+
+    def _resumed(self, msg: dict[str, Any]) -> None:
+        """A restarted service has caught up: complete its restart entry."""
+        for entry in reversed(self.restarts):
+            if entry["service"] == msg["service"] and entry["resumed_unix"] is None:
+                entry["resumed_unix"] = time.time()
+                entry["resumed_after_s"] = round(entry["resumed_unix"] - entry["detected_unix"], 3)
+                info = msg["counters"].get("resume") or {}
+                entry.update({k: info.get(k) for k in ("keyframe_scan", "history_messages", "suppressed", "replay_s")})
+                recorded = info.get("outputs_recorded") or {}
+                scans = [n for t, n in recorded.items() if t in ("particles", "map")]
+                if scans:  # the scans the dead service had completed, as recorded (statuses lag)
+                    entry["last_scan"] = max(scans) - 1
+                return
 
     def supervise(self, progress: Any = None, timeout: float | None = None) -> RunResult:
         """Wait for every service to exit; stop all at the first failure."""
@@ -179,15 +261,23 @@ class Launcher:
                     log.warning("launcher: best-effort service %s %s; the run goes on", name, kind)
                     continue
                 if name not in failed and name in self.procs:
-                    failed.append(name)
-                    reason = reason or (
+                    why = (
                         f"{name} died (liveliness lost)" if kind == "lost" else f"{name} failed: {st.get('detail', '')}"
                     )
-            for name, p in self.procs.items():
+                    if self._may_restart(name):
+                        self._restart(name, why)
+                        continue
+                    failed.append(name)
+                    reason = reason or why
+            for name, p in list(self.procs.items()):
                 rc = p.poll()
                 if rc is not None and rc != 0 and name not in failed and name not in self.best_effort:
+                    why = f"{name} exited with code {rc}"
+                    if self._may_restart(name):
+                        self._restart(name, why)
+                        continue
                     failed.append(name)
-                    reason = reason or f"{name} exited with code {rc}"
+                    reason = reason or why
             if failed:
                 log.error("run failed: %s; stopping the other services", reason)
                 self.stop_all(exclude=failed)
@@ -201,6 +291,10 @@ class Launcher:
                 self.stop_all()
                 return RunResult(1, self.summary, [], f"timed out after {timeout} s")
             time.sleep(0.05)
+
+    def _may_restart(self, name: str) -> bool:
+        done = sum(1 for r in self.restarts if r["service"] == name)
+        return name in self.restart and done < self.max_restarts
 
     def _finish_best_effort(self, grace: float = BEST_EFFORT_GRACE_S) -> None:
         """Give best-effort services (the monitor) ``grace`` seconds to finish, then stop them."""
@@ -245,6 +339,7 @@ class Launcher:
 def finish_summary(res: RunResult, launcher: Launcher, wall: float, source: str = "sim") -> dict[str, Any]:
     """The evaluator's summary plus wall time, real-time factor and the message accounting."""
     lost, rejected, per = account(launcher.statuses, source)
+    repaired = sum(sum(st["counters"].get("repaired", {}).values()) for st in launcher.statuses.values())
     cfg = launcher.cfg
     s = {  # the run's identity even when the evaluator never got to its summary
         "variant": cfg.filter.variant,
@@ -264,6 +359,8 @@ def finish_summary(res: RunResult, launcher: Launcher, wall: float, source: str 
             "messages_rejected": rejected,
             "failed_services": res.failed,
             "failure": res.reason,
+            "restarts": launcher.restarts,
+            "messages_repaired": repaired,  # missed after a restart, filled from the recorder
             "run_id": launcher.cfg.run_id,
             "recording": str(res.recording) if res.recording else None,
         }

@@ -32,7 +32,7 @@ import numpy as np
 from swarmslam.common import codec
 from swarmslam.common import provenance as common_provenance
 from swarmslam.common.config import RunConfig
-from swarmslam.common.messages import INPUT_TOPICS, OUTPUT_TOPICS, decode
+from swarmslam.common.messages import INPUT_TOPICS, RECOMPUTED_TOPICS, decode
 from swarmslam.common.recording import (  # noqa: F401 - load_recording and SalvageWarning are re-exported
     NotMcapError,
     RecordedMessage,
@@ -511,13 +511,14 @@ def diff_recordings(
 ) -> DiffResult:
     """Compare two recordings channel by channel, message by message, on their bytes.
 
-    ``topics`` defaults to the output topics (``OUTPUT_TOPICS``) present in either file;
+    ``topics`` defaults to the recomputed topics (``RECOMPUTED_TOPICS``: the outputs and the state
+    keyframes) present in either file;
     a topic asked for by name that is in neither file is a ValueError (a typo would otherwise
     pass as "identical"). Per channel: both counts, how many messages present in both differ,
     and the first difference, decoded to its first differing field. Truncated files are compared
     as far as they were salvaged (and a SalvageWarning is issued when they are loaded here).
     """
-    wanted = tuple(dict.fromkeys(topics)) if topics is not None else OUTPUT_TOPICS
+    wanted = tuple(dict.fromkeys(topics)) if topics is not None else RECOMPUTED_TOPICS
     ra = a if isinstance(a, Recording) else load_recording(a, topics=wanted)
     rb = b if isinstance(b, Recording) else load_recording(b, topics=wanted)
     ga, gb = _by_topic(ra, wanted), _by_topic(rb, wanted)

@@ -90,7 +90,7 @@ def test_reprocess_reproduces_every_output_byte_for_byte(recorded: Path, cfg: Ru
     new = tmp_path / RECORDING_NAME
     result = diff_recordings(recorded, new)
     assert result.identical, result.describe()
-    assert set(result.channels) == set(messages.OUTPUT_TOPICS)
+    assert set(result.channels) == set(messages.RECOMPUTED_TOPICS)  # the outputs and the state keyframes
     assert all(c.count_a > 0 for c in result.channels.values())
     assert diff_recordings(recorded, new, messages.INPUT_TOPICS).identical
     original = load_recording(recorded)

@@ -28,7 +28,7 @@ def register(sub: Any) -> None:
         nargs="+",
         metavar="TOPIC",
         help=f"compare only these channels (default: the outputs present in either file: "
-        f"{', '.join(messages.OUTPUT_TOPICS)}); name input topics to compare the simulator streams too",
+        f"{', '.join(messages.RECOMPUTED_TOPICS)}); name input topics to compare the simulator streams too",
     )
     g.add_argument(
         "--all-topics",

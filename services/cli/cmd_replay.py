@@ -17,6 +17,7 @@ from typing import Any
 from swarmslam.common import messages
 from swarmslam.services.cli.busopts import add_bus_options, open_bus
 from swarmslam.services.cli.cmd_run import CONSUMERS, add_launch_options, launch
+from swarmslam.services.cli.cmd_services import add_restart_options
 from swarmslam.services.cli.options import add_run_options, config_from_args, rate_type, warnings_to_stderr
 
 
@@ -63,6 +64,7 @@ def register(sub: Any) -> None:
     src.add_argument("--rate", type=rate_type, default=0.0)
     src.add_argument("--topics", default=",".join(messages.INPUT_TOPICS))
     src.add_argument("--expect", default=CONSUMERS)
+    add_restart_options(src)
     add_run_options(src)
     add_bus_options(src)
     src.set_defaults(func=run_source)
@@ -132,6 +134,13 @@ def run_source(args: argparse.Namespace) -> int:
     try:
         svc = service.Service(bus, "sim")
         expect = [s for s in args.expect.split(",") if s]
-        return service.serve_source(svc, recorded_batches(args.file, args.topics.split(",")), expect, rate=args.rate)
+        return service.serve_source(
+            svc,
+            recorded_batches(args.file, args.topics.split(",")),
+            expect,
+            rate=args.rate,
+            restartable=[s for s in args.allow_restart.split(",") if s],
+            restart_grace=args.restart_grace,
+        )
     finally:
         bus.close()

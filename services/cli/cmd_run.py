@@ -57,6 +57,13 @@ def add_launch_options(p) -> None:
     p.add_argument("--save-rrd", metavar="FILE", help="also start the Rerun monitor and save an .rrd file")
     p.add_argument("--timeout", type=float, metavar="S", help="stop the run after S seconds of wall time")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--restart-on-failure",
+        action="store_true",
+        help="restart a pose filter or mapper that dies or fails, once each, with --resume (it continues from "
+        "its last keyframe with the recorder's history; the outputs equal an uninterrupted run's byte for "
+        "byte); other failures still stop the run",
+    )
 
 
 def default_run_id(cfg) -> str:
@@ -80,6 +87,12 @@ def print_summary(s: dict[str, Any]) -> None:
     print_table(s, TABLE)
     if s.get("r_final_sigma"):
         print(f"  {'R final (sigma r, b)':24s} {s['r_final_sigma'][0]:.3f} m, {s['r_final_sigma'][1]:.3f} deg")
+    for r in s.get("restarts") or []:
+        kf = "the start" if r.get("keyframe_scan") is None else f"the keyframe of scan {r['keyframe_scan']}"
+        after = (
+            "not resumed" if r.get("resumed_after_s") is None else f"resumed from {kf} in {r['resumed_after_s']:.2f} s"
+        )
+        print(f"  {'restarted':24s} {r['service']} ({r['reason']}, at scan {r.get('last_scan')}): {after}")
     if s.get("failure"):
         print(f"  FAILED: {s['failure']}")
 
@@ -102,9 +115,10 @@ def launch(cfg, out: Path, source_argv: list[str], args: argparse.Namespace) -> 
     """Start recorder, evaluator, mapper, pose filter (and monitor), then the source; supervise; report."""
     from tqdm import tqdm
 
-    from swarmslam.services.launcher import Launcher, finish_summary
+    from swarmslam.services.launcher import RESTARTABLE, Launcher, finish_summary
 
-    launcher = Launcher(cfg, out)
+    restart = RESTARTABLE if getattr(args, "restart_on_failure", False) else ()
+    launcher = Launcher(cfg, out, restart=restart)
     recording = out / "run.mcap"
     bar = None if args.quiet else tqdm(desc="scans", unit="scan", dynamic_ncols=True)
 
@@ -129,6 +143,8 @@ def launch(cfg, out: Path, source_argv: list[str], args: argparse.Namespace) -> 
             )
             launcher.start("monitor", mon, best_effort=True)
             expect += ",monitor"  # the source waits for it, so the view starts at the first message
+        if restart:  # the source waits for a lost pose filter or mapper to come back
+            source_argv = [*source_argv, "--allow-restart", ",".join(restart)]
         launcher.start("sim", [*source_argv, "--expect", expect])
         res = launcher.supervise(progress, timeout=args.timeout)
         wall = time.monotonic() - t0

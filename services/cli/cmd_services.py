@@ -15,6 +15,25 @@ from swarmslam.services.cli.busopts import add_bus_options, open_bus
 from swarmslam.services.cli.options import add_run_options, config_from_args, rate_type
 
 SERVICES = ["pose_filter", "mapper", "evaluator", "recorder"]
+FROM_RECORDER = "recorder"  # --resume without a file: ask the recorder
+
+
+def add_restart_options(p: argparse.ArgumentParser) -> None:
+    """The source's options for services that may be restarted (sim, replay-source)."""
+    p.add_argument(
+        "--allow-restart",
+        default="",
+        metavar="LIST",
+        help="comma-separated services (pose_filter, mapper) whose loss does not stop the run: the source "
+        "waits for them to come back (resumed)",
+    )
+    p.add_argument(
+        "--restart-grace",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="how long to wait for a lost --allow-restart service before stopping the run (default 60)",
+    )
 
 
 def register(sub) -> None:
@@ -57,6 +76,16 @@ def register(sub) -> None:
                 metavar="S",
                 help="give up when they are not ready after S seconds",
             )
+            add_restart_options(p)
+        if name in ("pose-filter", "mapper"):
+            p.add_argument(
+                "--resume",
+                nargs="?",
+                const=FROM_RECORDER,
+                metavar="FILE.mcap",
+                help="continue a run from this service's last keyframe: the history (keyframe, inputs after it, "
+                "what is already recorded) comes from the run's recorder over the bus, or from FILE.mcap",
+            )
         if name == "record":
             p.add_argument(
                 "--out", default="recordings", metavar="DIR", help="folder for <run>.mcap (default recordings/)"
@@ -83,7 +112,14 @@ def start(name: str, args: argparse.Namespace) -> int:
         try:
             expect = [s for s in args.expect.split(",") if s]
             return service.serve_sim(
-                node, bus, expect, rate=args.rate, window=args.window, ready_timeout=args.ready_timeout
+                node,
+                bus,
+                expect,
+                rate=args.rate,
+                window=args.window,
+                ready_timeout=args.ready_timeout,
+                restartable=[s for s in args.allow_restart.split(",") if s],
+                restart_grace=args.restart_grace,
             )
         finally:
             bus.close()
@@ -106,6 +142,17 @@ def start(name: str, args: argparse.Namespace) -> int:
     node = Node(cfg)
     bus = open_bus(args, cfg.run_id, node.name)
     try:
-        return service.serve_node(node, bus)
+        return service.serve_node(node, bus, resume=history_source(getattr(args, "resume", None), node, bus))
     finally:
         bus.close()
+
+
+def history_source(resume: str | None, node, bus):
+    """Where ``--resume`` takes the history from: the recorder over the bus, or a recording file."""
+    if resume is None:
+        return None
+    from swarmslam.services import resume as res
+
+    if resume == FROM_RECORDER:
+        return res.RecorderHistory(bus, node.name, node.inputs, node.outputs)
+    return res.FileHistory(resume, node.name, node.inputs, node.outputs)

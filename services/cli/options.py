@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from swarmslam.common.config import VARIANTS, RunConfig, load_scenario, make_filter_config
+from swarmslam.common.config import DEFAULT_KEYFRAME_EVERY, VARIANTS, RunConfig, load_scenario, make_filter_config
 
 
 def rate_type(text: str) -> float:
@@ -98,6 +98,13 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--loops", type=int, metavar="L", help="laps of the waypoint loop; default 2")
     g.add_argument(
+        "--keyframe-every",
+        type=int,
+        metavar="K",
+        help="pose filter and mapper publish their state every K scans, for --resume; 0 = never; "
+        f"default {DEFAULT_KEYFRAME_EVERY}",
+    )
+    g.add_argument(
         "--run",
         dest="run_id",
         metavar="ID",
@@ -153,12 +160,14 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
         fc = make_filter_config(variant, **keep)
     if gate == GATE_OFF:
         fc = dataclasses.replace(fc, gate_probability=None)
+    keyframe_every = getattr(args, "keyframe_every", None)
     return RunConfig(
         run_id=args.run_id or base.run_id,
         seed=base.seed if args.seed is None else args.seed,
         world=args.world or base.world,
         scenario=sc,
         filter=fc,
+        keyframe_every=base.keyframe_every if keyframe_every is None else keyframe_every,
     )
 
 

@@ -7,6 +7,9 @@ Every rule is a class built from ``(r0, cfg)`` with one method::
 called once per scan with the scan's EKF updates of re-observed landmarks (innovations, their
 covariance S = G Σ Gᵀ + R and the map part G Σ Gᵀ, each (M, K, ...)) and the particle weights.
 ``static`` keeps R fixed (classic FastSLAM); ``anfis`` and ``covmatch`` adapt it (paper §3.2).
+``state()`` returns everything the rule carries from scan to scan (arrays and plain values) and
+``load_state(state)`` puts it back, so a mapper resumed from a keyframe adapts exactly as the
+uninterrupted one (services/resume.py).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from swarmslam.common import state as saved
 from swarmslam.common.config import FilterConfig
 from swarmslam.services.mapper.ekf import EkfUpdate
 
@@ -25,6 +29,8 @@ class RAdapter(Protocol):
     def update(self, upd: EkfUpdate, w: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]: ...
 
     def state(self) -> dict[str, Any]: ...
+
+    def load_state(self, state: dict[str, Any]) -> None: ...
 
 
 class StaticR:
@@ -37,7 +43,10 @@ class StaticR:
         return self.r, {}
 
     def state(self) -> dict[str, Any]:
-        return {"r": self.r}
+        return {"r": self.r.copy()}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.r = saved.array(state, "r", "f8", 2, 2)
 
 
 ADAPTERS: dict[str, type] = {"static": StaticR}

@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common import state as saved
+
 TERMS = ("L", "LM", "Z", "HM", "H")
 
 # Table 1: output term q (of S1..S7) for row i = ΔDOM term, column j = DOM term.
@@ -124,3 +126,9 @@ class Anfis:
 
     def state(self) -> dict[str, Any]:
         return {"centres": self.centres.copy(), "widths": self.widths.copy(), "singletons": self.singletons.copy()}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Put back what :meth:`state` returned (a keyframe's), checking shapes."""
+        self.centres = saved.array(state, "centres", "f8", 2, 5)
+        self.widths = saved.array(state, "widths", "f8", 2, 5)
+        self.singletons = saved.array(state, "singletons", "f8", 25)

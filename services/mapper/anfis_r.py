@@ -84,6 +84,7 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common import state as saved
 from swarmslam.common.config import FilterConfig
 from swarmslam.common.models import inv2, wrap
 from swarmslam.services.mapper.anfis import Anfis
@@ -198,6 +199,24 @@ class InnovationWindow:
             "pair_d": np.array([self.last[i][2] for i in ids], dtype=np.float64).reshape(-1, 2),
         }
 
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Put back what :meth:`state` returned; the window length must be this configuration's."""
+        n = len(self.c_win)
+        self.c_win = saved.array(state, "c_window", "f8", n, 2)
+        self.h_win = saved.array(state, "h_window", "f8", n, 2)
+        self.count = saved.integer(state, "count")
+        self.calls = saved.integer(state, "calls")
+        sizes: dict[str, int] = {}
+        ids = saved.array(state, "pair_ids", "i8", "P", sizes=sizes)
+        scans = saved.array(state, "pair_scans", "i8", "P", sizes=sizes)
+        eps = saved.array(state, "pair_eps", "f8", "P", 2, sizes=sizes)
+        d = saved.array(state, "pair_d", "f8", "P", 2, sizes=sizes, finite=False)  # NaN: no difference yet
+        self.last = {
+            int(i): (int(k), e.copy(), x.copy())
+            for i, k, e, x in zip(ids.tolist(), scans.tolist(), eps, d, strict=True)
+        }
+        self.context = None
+
 
 def _sigma_stats(r: np.ndarray) -> dict[str, float]:
     return {"r_sigma_r": float(np.sqrt(r[0, 0])), "r_sigma_b_deg": float(np.degrees(np.sqrt(r[1, 1])))}
@@ -241,6 +260,10 @@ class CovMatchR:
 
     def state(self) -> dict[str, Any]:
         return {"r": self.r.copy(), **self.window.state()}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.r = saved.array(state, "r", "f8", 2, 2)
+        self.window.load_state(state)
 
 
 class AnfisR:
@@ -288,6 +311,14 @@ class AnfisR:
         for key, net in zip(("r", "b"), self.nets, strict=True):
             st.update({f"anfis_{key}_{k}": v for k, v in net.state().items()})
         return st
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.r = saved.array(state, "r", "f8", 2, 2)
+        self.dom_prev = None if saved.field(state, "dom_prev") is None else saved.array(state, "dom_prev", "f8", 2)
+        self.window.load_state(state)
+        for key, net in zip(("r", "b"), self.nets, strict=True):
+            prefix = f"anfis_{key}_"
+            net.load_state({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)})
 
 
 ADAPTERS: dict[str, type] = {"anfis": AnfisR, "covmatch": CovMatchR}

@@ -4,6 +4,14 @@ Scan k: once the maps hold scan k-1's update, publish ``map_prior`` k (every par
 the landmarks scan k re-observes, and the current R); when ``particles`` k arrives, update those
 EKFs from each particle's pose, add new landmarks, adapt R, reorder by the ancestors, and publish
 ``map`` k (DESIGN.md §2, steps 2 and 4).
+
+Keyframes (services/resume.py): right after every K-th scan's ``map`` (``RunConfig.keyframe_every``)
+it also publishes ``keyframe/mapper``, its whole state at that point: every particle's landmark
+means (M, N, 2) and covariances (M, N, 2, 2) with the landmark ids (N,) in slot order and the
+arrays' capacity, the R adaptation's state (``adapter.state()``: R, the innovation window and
+pairing memory, the ANFIS parameters), the prior weights (M,) and the next scan. Left out: the
+inputs not yet consumed (timing-dependent; a resumed mapper is fed every message after the
+``inputs`` sequence numbers again) and the run's length from ``end`` (replayed whole).
 """
 
 from __future__ import annotations
@@ -12,9 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common import state as saved
 from swarmslam.common.config import RunConfig
+from swarmslam.common.messages import keyframe_topic
 from swarmslam.common.models import gate_threshold
-from swarmslam.common.node import InputError, Output
+from swarmslam.common.node import InputError, Output, count_outputs, counts, sent_with
 from swarmslam.services.mapper.adapt_r import make_adapter
 from swarmslam.services.mapper.step import LandmarkMaps, gate_counts
 
@@ -22,7 +32,7 @@ from swarmslam.services.mapper.step import LandmarkMaps, gate_counts
 class MapperNode:
     name = "mapper"
     inputs = ("world", "scan", "particles", "end")
-    outputs = ("map_prior", "map")
+    outputs = ("map_prior", "map", keyframe_topic("mapper"))
 
     def __init__(self, cfg: RunConfig) -> None:
         self.cfg = cfg
@@ -36,6 +46,8 @@ class MapperNode:
         m = cfg.filter.particles
         self.w_prior = np.full(m, 1.0 / m)  # particle weights before the next scan's likelihood
         self.total_scans: int | None = None
+        self.consumed: dict[str, int] = {}  # input topic -> seq of the last message the state includes
+        self.sent: dict[str, int] = {}  # output topic -> messages produced
 
     @property
     def finished(self) -> bool:
@@ -62,7 +74,7 @@ class MapperNode:
             self.particles[msg["scan"]] = msg
         elif topic == "end":
             self.total_scans = msg["scans"]
-        return self._advance()
+        return count_outputs(self.sent, self._advance())
 
     def _advance(self) -> list[Output]:
         out: list[Output] = []
@@ -95,9 +107,14 @@ class MapperNode:
             p = self.particles.pop(self.k, None)
             if p is None:
                 break
-            out.append(("map", self._update(self.scans.pop(self.k), p)))
+            scan = self.scans.pop(self.k)
+            out.append(("map", self._update(scan, p)))
+            self.consumed.update(scan=scan["seq"], particles=p["seq"])
             self.k += 1
             self.prior_sent = False
+            every = self.cfg.keyframe_every
+            if every and self.k % every == 0:
+                out.append((keyframe_topic(self.name), self._keyframe(scan, sent_with(self.sent, out))))
         return out
 
     def _update(self, scan: dict[str, Any], p: dict[str, Any]) -> dict[str, Any]:
@@ -140,3 +157,57 @@ class MapperNode:
             "r": self.adapter.r.copy(),
             "stats": stats,
         }
+
+    # -- keyframes ----------------------------------------------------------------------------
+    def _keyframe(self, scan: dict[str, Any], sent: dict[str, int]) -> dict[str, Any]:
+        """The state right after the map update of ``scan`` (see the module docstring)."""
+        maps = self.maps
+        assert maps is not None
+        st = maps.state()
+        return {
+            "service": self.name,
+            "scan": scan["scan"],
+            "step": scan["step"],
+            "t": scan["t"],
+            "inputs": dict(self.consumed),
+            "sent": sent,
+            "state": {
+                "landmark_ids": st["ids"],
+                "means": st["means"],
+                "covs": st["covs"],
+                "capacity": int(maps.means.shape[1]),
+                "adapter": self.adapter.state(),
+                "w_prior": self.w_prior.copy(),
+                "next_scan": self.k,
+            },
+        }
+
+    def restore(self, keyframe: dict[str, Any]) -> dict[str, int]:
+        """Continue from ``keyframe`` (after the world message); return the output counts to stamp on from.
+
+        Inputs still buffered are dropped: the resumed node is fed again every message after the
+        keyframe's ``inputs``. Raises StateError (a ValueError) for a state that does not fit.
+        """
+        if self.maps is None:
+            raise InputError("a mapper restores a keyframe only after the world message")
+        st, m = keyframe["state"], self.cfg.filter.particles
+        sizes: dict[str, int] = {}
+        ids = saved.array(st, "landmark_ids", "i8", "N", sizes=sizes)
+        means = saved.array(st, "means", "f8", m, "N", 2, sizes=sizes)
+        covs = saved.array(st, "covs", "f8", m, "N", 2, 2, sizes=sizes)
+        capacity = saved.integer(st, "capacity", max(1, len(ids)))
+        w_prior = saved.array(st, "w_prior", "f8", m)
+        next_scan = saved.integer(st, "next_scan")
+        if next_scan != keyframe["scan"] + 1 or len(set(ids.tolist())) != len(ids):
+            raise saved.StateError(f"keyframe of scan {keyframe['scan']} is inconsistent (next scan, landmark ids)")
+        self.adapter.load_state(saved.field(st, "adapter"))
+        maps = LandmarkMaps(m)
+        maps.means, maps.covs = np.zeros((m, capacity, 2)), np.zeros((m, capacity, 2, 2))
+        maps.insert(ids, means, covs)
+        self.maps = maps
+        self.w_prior, self.k, self.prior_sent = w_prior, next_scan, False
+        self.scans, self.particles = {}, {}
+        self.consumed = counts(keyframe, "inputs", self.inputs)
+        self.sent = counts(keyframe, "sent", self.outputs)
+        self.sent[keyframe_topic(self.name)] = self.sent.get(keyframe_topic(self.name), 0) + 1
+        return dict(self.sent)

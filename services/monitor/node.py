@@ -26,8 +26,8 @@ IGNORED = frozenset(TOPICS) - DRAWN_TOPICS
 
 
 def schema_topic(topic: str) -> str:
-    """The schema a topic's messages follow (``status/<service>`` -> ``status``)."""
-    return "status" if topic.startswith("status/") else topic
+    """The schema a topic's messages follow (``status/<service>`` -> ``status``, ``keyframe/...`` -> ``keyframe``)."""
+    return messages.schema_of(topic)
 
 
 class MonitorNode:
@@ -130,7 +130,7 @@ def convert_recording(
 
             items = tqdm(rec.messages, desc="messages", unit="msg", dynamic_ncols=True)
         for m in items:
-            if m.topic in IGNORED:
+            if m.topic in IGNORED or m.topic.startswith(messages.KEYFRAME_PREFIX):  # state keyframes draw nothing
                 continue
             try:
                 msg = messages.decode(schema_topic(m.topic), m.data)

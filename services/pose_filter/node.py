@@ -3,15 +3,25 @@
 Per control step it publishes ``pose``; at each scan, once the scan and the mapper's map prior for
 it are both in, it publishes ``particles`` (poses before resampling, log-weights, ancestors) and
 then the step's ``pose`` (DESIGN.md §2, step 3).
+
+Keyframes (services/resume.py): right after every K-th scan (``RunConfig.keyframe_every``) it also
+publishes ``keyframe/pose_filter``, its whole state at that point: the particles' poses (M, 3),
+log-weights (M,) and accumulated motion covariance (M, 3, 3), the scans done, the next control
+step, and whether the run is finished. Nothing else carries over: the per-interval prediction
+generator is created afresh after each scan (PoseFilter.update resets it) and the buffers of
+inputs not yet consumed are left out, since their contents depend on arrival timing; a resumed
+node gets those inputs again, every message after the ``inputs`` sequence numbers.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+from swarmslam.common import state as saved
 from swarmslam.common.config import RunConfig
+from swarmslam.common.messages import keyframe_topic
 from swarmslam.common.models import MotionModel
-from swarmslam.common.node import InputError, Output
+from swarmslam.common.node import InputError, Output, count_outputs, counts, sent_with
 from swarmslam.services.pose_filter.likelihood import ScanObservation
 from swarmslam.services.pose_filter.step import PoseFilter, pose_estimate
 
@@ -19,7 +29,7 @@ from swarmslam.services.pose_filter.step import PoseFilter, pose_estimate
 class PoseFilterNode:
     name = "pose_filter"
     inputs = ("world", "control", "scan", "map_prior")
-    outputs = ("particles", "pose")
+    outputs = ("particles", "pose", keyframe_topic("pose_filter"))
 
     def __init__(self, cfg: RunConfig) -> None:
         self.cfg = cfg
@@ -30,6 +40,8 @@ class PoseFilterNode:
         self.next_step = 1
         self.pending: dict[str, Any] | None = None  # control whose scan we wait for
         self.done = False
+        self.consumed: dict[str, int] = {}  # input topic -> seq of the last message the state includes
+        self.sent: dict[str, int] = {}  # output topic -> messages produced
 
     @property
     def finished(self) -> bool:
@@ -54,7 +66,7 @@ class PoseFilterNode:
                 raise InputError(f"map prior has {m} particles, this pose filter runs {self.cfg.filter.particles}")
             _accept(self.priors, msg["scan"], self.pf.scans if self.pf else 0, "map prior for scan")
             self.priors[msg["scan"]] = msg
-        return self._advance()
+        return count_outputs(self.sent, self._advance())
 
     def _advance(self) -> list[Output]:
         out: list[Output] = []
@@ -66,12 +78,18 @@ class PoseFilterNode:
                 k = pf.scans
                 if k not in self.scans or k not in self.priors:
                     break
-                out.extend(self._scan(self.pending, self.scans.pop(k), self.priors.pop(k)))
+                scan, prior = self.scans.pop(k), self.priors.pop(k)
+                out.extend(self._scan(self.pending, scan, prior))
+                self.consumed.update(scan=scan["seq"], map_prior=prior["seq"])
+                every = self.cfg.keyframe_every
+                if every and pf.scans % every == 0:
+                    out.append((keyframe_topic(self.name), self._keyframe(self.pending, sent_with(self.sent, out))))
                 self.pending = None
                 continue
             c = self.controls.pop(self.next_step, None)
             if c is None:
                 break
+            self.consumed["control"] = c["seq"]
             pf.predict(c["u"], c["dt"])
             self.next_step += 1
             if c["scan_follows"]:
@@ -114,6 +132,51 @@ class PoseFilterNode:
             "stats": res.stats,
         }
         return [("particles", particles), self._pose(c, est)]
+
+    # -- keyframes ----------------------------------------------------------------------------
+    def _keyframe(self, c: dict[str, Any], sent: dict[str, int]) -> dict[str, Any]:
+        """The state right after the scan at control ``c`` (see the module docstring)."""
+        pf = self.pf
+        assert pf is not None
+        return {
+            "service": self.name,
+            "scan": pf.scans - 1,
+            "step": c["step"],
+            "t": c["t"],
+            "inputs": dict(self.consumed),
+            "sent": sent,
+            "state": {
+                "poses": pf.poses.copy(),
+                "logw": pf.logw.copy(),
+                "pv": pf.pv.copy(),
+                "scans": pf.scans,
+                "next_step": self.next_step,
+                "done": self.done,
+            },
+        }
+
+    def restore(self, keyframe: dict[str, Any]) -> dict[str, int]:
+        """Continue from ``keyframe`` (after the world message); return the output counts to stamp on from.
+
+        Inputs still buffered are dropped: the resumed node is fed again every message after the
+        keyframe's ``inputs``. Raises StateError (a ValueError) for a state that does not fit.
+        """
+        if self.pf is None:
+            raise InputError("a pose filter restores a keyframe only after the world message")
+        st, m = keyframe["state"], self.cfg.filter.particles
+        poses = saved.array(st, "poses", "f8", m, 3)
+        logw = saved.array(st, "logw", "f8", m)
+        pv = saved.array(st, "pv", "f8", m, 3, 3)
+        scans, next_step, done = saved.integer(st, "scans"), saved.integer(st, "next_step", 1), saved.flag(st, "done")
+        if scans != keyframe["scan"] + 1:
+            raise saved.StateError(f"keyframe of scan {keyframe['scan']} holds a state after {scans} scans")
+        self.pf.poses, self.pf.logw, self.pf.pv, self.pf.scans = poses, logw, pv, scans
+        self.next_step, self.done, self.pending = next_step, done, None
+        self.controls, self.scans, self.priors = {}, {}, {}
+        self.consumed = counts(keyframe, "inputs", self.inputs)
+        self.sent = counts(keyframe, "sent", self.outputs)
+        self.sent[keyframe_topic(self.name)] = self.sent.get(keyframe_topic(self.name), 0) + 1
+        return dict(self.sent)
 
 
 def _accept(buffer: dict[int, Any], index: int, done_below: int, what: str) -> None:

@@ -5,17 +5,24 @@ counted and logged, not recorded), sequence-checked, and written with log_time =
 The recorder ends when every expected service has reported done (or on SIGINT/SIGTERM), and
 always finishes the file so it is complete; a killed recorder leaves chunks flushed at least
 every 100 ms, which ``read_recording`` salvages.
+
+It also answers history queries (``recorder/history``, services/resume.py) for a pose filter or
+mapper resuming from its last keyframe: from its own loop, after writing out every message already
+in its inbox, it flushes the file and replies with what ``resume.read_history`` finds in it.
+A service that reports ``failed`` and then comes back (restarted) counts as unfinished again.
 """
 
 from __future__ import annotations
 
 import logging
 import queue
+import time
 from pathlib import Path
 from typing import Any
 
 from swarmslam.common.bus import Bus
 from swarmslam.common.recording import RecordingWriter
+from swarmslam.services.resume import HISTORY_KEY, answer_history_request
 from swarmslam.services.service import Service
 
 log = logging.getLogger("swarmslam.recorder")
@@ -26,33 +33,65 @@ def serve_recorder(bus: Bus, path: Path, metadata: dict[str, Any], expect: list[
     svc.install_signals()
     writer = RecordingWriter(path, metadata)
     bus.subscribe(["**"])
+    history = bus.declare_queryable(HISTORY_KEY)
     bus.declare_alive()
     svc.status("ready")
     log.info("recorder writing %s", path)
     finished: set[str] = set()
     t_ns = 0
+
+    def record(topic: str, data: bytes) -> None:
+        nonlocal t_ns
+        if topic == "status/recorder":
+            return
+        msg = svc.receive(topic, data)
+        if msg is None:
+            return
+        t = msg.get("t")
+        if isinstance(t, float):
+            t_ns = max(t_ns, int(round(t * 1e9)))
+        if "scan" in msg and isinstance(msg["scan"], int) and not topic.startswith("status/"):
+            svc.scan = max(svc.scan, msg["scan"])
+        writer.write(topic, data, t_ns, msg["seq"])
+        if topic.startswith("status/"):
+            if msg["state"] in ("done", "failed", "stopped"):
+                finished.add(msg["service"])
+                if msg["state"] != "done":
+                    log.error("recorder: %s reported %s: %s", msg["service"], msg["state"], msg["detail"])
+            else:  # a restarted service is running again
+                finished.discard(msg["service"])
+
+    def answer(query: Any) -> None:
+        t0 = time.monotonic()
+        for _ in range(bus.inbox.qsize()):  # everything received before the query goes in first
+            try:
+                record(*bus.inbox.get_nowait())
+            except queue.Empty:
+                break
+        writer.flush()
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            parts = answer_history_request(payload, path)
+            for part in parts:
+                query.reply(query.key_expr, part)
+            log.info("recorder: answered a history query (%d parts) in %.2f s", len(parts), time.monotonic() - t0)
+        except Exception as exc:  # a bad request must not stop the recording
+            log.exception("recorder: history query failed")
+            query.reply_err(f"{type(exc).__name__}: {exc}")
+        finally:
+            query.drop()
+
     try:
         while not svc.stop.is_set():
+            query = history.try_recv()
+            if query is not None:
+                answer(query)
             try:
                 topic, data = bus.inbox.get(timeout=0.1)
             except queue.Empty:
                 svc.maybe_progress()
                 continue
-            if topic == "status/recorder":
-                continue
-            msg = svc.receive(topic, data)
-            if msg is None:
-                continue
-            t = msg.get("t")
-            if isinstance(t, float):
-                t_ns = max(t_ns, int(round(t * 1e9)))
-            if "scan" in msg and isinstance(msg["scan"], int) and not topic.startswith("status/"):
-                svc.scan = max(svc.scan, msg["scan"])
-            writer.write(topic, data, t_ns, msg["seq"])
-            if topic.startswith("status/") and msg["state"] in ("done", "failed", "stopped"):
-                finished.add(msg["service"])
-                if msg["state"] != "done":
-                    log.error("recorder: %s reported %s: %s", msg["service"], msg["state"], msg["detail"])
+            record(topic, data)
             if expect and finished >= set(expect):
                 break
             svc.maybe_progress()
