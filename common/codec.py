@@ -31,16 +31,27 @@ class DecodeError(ValueError):
     """A message that could not be decoded; the text says why."""
 
 
+_HEADS: dict[tuple[np.dtype, tuple[int, ...]], bytes] = {}  # array header by (dtype, shape): most repeat
+
+
 def _default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
-        dt = obj.dtype.newbyteorder("<") if obj.dtype.byteorder not in ("<", "|", "=") else obj.dtype
-        dt = np.dtype(dt.str.replace("=", "<"))
-        if dt not in _CODES:
-            raise TypeError(f"arrays of dtype {obj.dtype} are not supported on the wire")
+        code = _CODES.get(obj.dtype)  # native little-endian dtypes compare equal to their '<' form
+        if code is None:
+            dt = obj.dtype.newbyteorder("<") if obj.dtype.byteorder not in ("<", "|", "=") else obj.dtype
+            dt = np.dtype(dt.str.replace("=", "<"))
+            if dt not in _CODES:
+                raise TypeError(f"arrays of dtype {obj.dtype} are not supported on the wire")
+            obj, code = obj.astype(dt), _CODES[dt]
         if obj.ndim > _MAX_NDIM:
             raise TypeError(f"arrays of more than {_MAX_NDIM} dimensions are not supported")
-        head = struct.pack(f"<BB{obj.ndim}I", _CODES[dt], obj.ndim, *obj.shape)
-        return msgpack.ExtType(ARRAY_EXT, head + np.ascontiguousarray(obj, dtype=dt).tobytes())
+        key = (obj.dtype, obj.shape)
+        head = _HEADS.get(key)
+        if head is None:
+            head = struct.pack(f"<BB{obj.ndim}I", code, obj.ndim, *obj.shape)
+            if len(_HEADS) < 4096:
+                _HEADS[key] = head
+        return msgpack.ExtType(ARRAY_EXT, head + obj.tobytes())
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot encode {type(obj).__name__}")
