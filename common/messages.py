@@ -9,6 +9,7 @@ services count and log it and keep running.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -143,12 +144,15 @@ class MessageError(ValueError):
 
 
 def _check_field(topic: str, name: str, spec: Any, value: Any, sizes: dict[str, int]) -> None:
+    if type(spec) is tuple:
+        _check_array(topic, name, spec, value, sizes)
+        return
     if spec == ANY:
         return
     if spec == F:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise MessageError(topic, f"field {name!r} must be a number, got {type(value).__name__}")
-        if not np.isfinite(value):
+        if isinstance(value, float) and not math.isfinite(value):
             raise MessageError(topic, f"field {name!r} is not finite")
         return
     if spec == I:
@@ -158,14 +162,17 @@ def _check_field(topic: str, name: str, spec: Any, value: Any, sizes: dict[str, 
             raise MessageError(topic, f"field {name!r} is out of range")
         return
     if spec in (S, B, D):
-        want = {S: str, B: bool, D: dict}[spec]
+        want = _PY_TYPES[spec]
         if not isinstance(value, want):
             raise MessageError(topic, f"field {name!r} must be {want.__name__}, got {type(value).__name__}")
         return
-    _, dtype, shape = spec
+
+
+def _check_array(topic: str, name: str, spec: Any, value: Any, sizes: dict[str, int]) -> None:
+    _, dtype, shape, np_dtype = spec
     if not isinstance(value, np.ndarray):
         raise MessageError(topic, f"field {name!r} must be an array, got {type(value).__name__}")
-    if value.dtype != np.dtype("<" + dtype):
+    if value.dtype != np_dtype:
         raise MessageError(topic, f"field {name!r} must have dtype {dtype}, got {value.dtype}")
     if value.ndim != len(shape):
         raise MessageError(topic, f"field {name!r} must have {len(shape)} dimensions, got shape {value.shape}")
@@ -184,29 +191,47 @@ def _check_field(topic: str, name: str, spec: Any, value: Any, sizes: dict[str, 
         raise MessageError(topic, f"field {name!r} holds NaN or inf")
 
 
+_PY_TYPES = {S: str, B: bool, D: dict}
+# topic -> (allowed field names, [(name, optional, spec)]), array specs with their numpy dtype
+_COMPILED: dict[str, tuple[frozenset[str], list[tuple[str, bool, Any]]]] = {}
+
+
+def _compiled(topic: str) -> tuple[frozenset[str], list[tuple[str, bool, Any]]] | None:
+    """The topic's schema prepared once: names split from the optional marker, dtypes built."""
+    c = _COMPILED.get(topic)
+    if c is None:
+        schema = SCHEMAS.get(topic)
+        if schema is None:
+            return None
+        fields = []
+        for key, spec in schema.items():
+            if isinstance(spec, tuple):
+                spec = (*spec, np.dtype("<" + spec[1]))
+            fields.append((key.rstrip(OPT), key.endswith(OPT), spec))
+        c = _COMPILED[topic] = (frozenset(["seq", *(f[0] for f in fields)]), fields)
+    return c
+
+
 def validate(topic: str, msg: Any) -> dict[str, Any]:
     """Check ``msg`` against the topic's schema; return it or raise :class:`MessageError`."""
-    schema = SCHEMAS.get(topic)
-    if schema is None:
+    compiled = _compiled(topic)
+    if compiled is None:
         raise MessageError(topic, "unknown topic")
     if not isinstance(msg, dict):
         raise MessageError(topic, f"message must be a map, got {type(msg).__name__}")
     seq = msg.get("seq")
     if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 2**62:
         raise MessageError(topic, "missing or invalid 'seq'")
+    allowed, fields = compiled
     sizes: dict[str, int] = {}
-    allowed = {"seq"}
-    for key, spec in schema.items():
-        optional = key.endswith(OPT)
-        name = key.rstrip(OPT)
-        allowed.add(name)
+    for name, optional, spec in fields:
         if name not in msg or (optional and msg[name] is None):
             if optional:
                 continue
             raise MessageError(topic, f"missing field {name!r}")
         _check_field(topic, name, spec, msg[name], sizes)
-    extra = set(msg) - allowed
-    if extra:
+    if len(msg) > len(allowed) or not allowed.issuperset(msg):
+        extra = set(msg) - allowed
         raise MessageError(topic, f"unexpected fields {sorted(map(str, extra))}")
     return msg
 

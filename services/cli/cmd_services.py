@@ -140,6 +140,10 @@ def start(name: str, args: argparse.Namespace) -> int:
     else:
         from swarmslam.services.evaluator.node import EvaluatorNode as Node
     node = Node(cfg)
+    if name in ("pose-filter", "mapper"):
+        from swarmslam.common import kernels
+
+        kernels.warm_up()  # load the compiled kernels now, not at the first scan
     bus = open_bus(args, cfg.run_id, node.name)
     try:
         return service.serve_node(node, bus, resume=history_source(getattr(args, "resume", None), node, bus))

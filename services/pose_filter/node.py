@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from swarmslam.common import state as saved
 from swarmslam.common.config import RunConfig
 from swarmslam.common.messages import keyframe_topic
@@ -112,11 +114,10 @@ class PoseFilterNode:
             raise RuntimeError(f"scan {scan['scan']} is at step {scan['step']}, the control flagged step {c['step']}")
         if prior["step"] != scan["step"]:
             raise RuntimeError(f"map prior {prior['scan']} is for step {prior['step']}, scan is at {scan['step']}")
-        index = {int(i): j for j, i in enumerate(scan["ids"])}
-        try:
-            rows = [index[int(i)] for i in prior["ids"]]
-        except KeyError as exc:
-            raise RuntimeError(f"map prior {prior['scan']} names landmark {exc} that the scan does not hold") from None
+        rows = scan_rows(scan["ids"], prior["ids"])
+        if rows is None:
+            missing = sorted(set(prior["ids"].tolist()) - set(scan["ids"].tolist()))
+            raise RuntimeError(f"map prior {prior['scan']} names landmark {missing[0]} that the scan does not hold")
         obs = ScanObservation(scan["z"][rows], prior["mean"], prior["cov"], prior["r"])
         res = pf.update(obs, n_new=len(scan["ids"]) - len(rows))
         est = pose_estimate(res.poses, res.logw)
@@ -177,6 +178,16 @@ class PoseFilterNode:
         self.sent = counts(keyframe, "sent", self.outputs)
         self.sent[keyframe_topic(self.name)] = self.sent.get(keyframe_topic(self.name), 0) + 1
         return dict(self.sent)
+
+
+def scan_rows(scan_ids: np.ndarray, prior_ids: np.ndarray) -> np.ndarray | None:
+    """Row of the scan holding each landmark of the prior (the last one if repeated); None if one is missing."""
+    order = np.argsort(scan_ids, kind="stable")
+    ordered = scan_ids[order]
+    pos = np.searchsorted(ordered, prior_ids, side="right") - 1
+    if len(prior_ids) and (len(ordered) == 0 or np.any(pos < 0) or np.any(ordered[np.maximum(pos, 0)] != prior_ids)):
+        return None
+    return order[pos]
 
 
 def _accept(buffer: dict[int, Any], index: int, done_below: int, what: str) -> None:
