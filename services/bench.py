@@ -672,7 +672,7 @@ def bench_pipeline(
 
     from swarmslam.common.recording import read_recording
     from swarmslam.services.cli.cmd_run import CONSUMERS
-    from swarmslam.services.launcher import Launcher, finish_summary
+    from swarmslam.services.launcher import Launcher, finish_summary, scan_progress
 
     label = "pipeline" if rate <= 0 else f"pipeline@{rate:g}x"
     case = Case(f"{label}/{variant}/{particles}", "pipeline", variant, particles, extra={"rate": rate or "max"})
@@ -686,18 +686,10 @@ def bench_pipeline(
         recording = folder / "run.mcap"
         bar = tqdm(desc="pipeline", unit="scan", disable=not progress, leave=False)
 
-        def on_status(statuses: dict[str, Any]) -> None:
-            if "evaluator" in statuses:
-                k = statuses["evaluator"]["scan"] + 1
-                if k > bar.n:
-                    bar.update(k - bar.n)
-
+        on_status = scan_progress(bar)
         try:
             t0 = time.monotonic()
-            launcher.start("recorder", ["record", "--file", str(recording)])
-            launcher.start("evaluator", ["evaluator"])
-            launcher.start("mapper", ["mapper"])
-            launcher.start("pose_filter", ["pose-filter"])
+            launcher.start_consumers(recording)
             launcher.start("sim", ["sim", "--rate", "max" if rate <= 0 else str(rate), "--expect", CONSUMERS])
             res = launcher.supervise(on_status, timeout=timeout)
             wall = time.monotonic() - t0

@@ -26,7 +26,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -146,6 +146,14 @@ class Launcher:
         self.alive[name] = up
         if not up:
             self.events.put(("lost", name))
+
+    def start_consumers(self, recording: Path) -> None:
+        """Start the recorder, evaluator, mapper and pose filter: everything but the source, which
+        is started last and waits for their ready statuses."""
+        self.start("recorder", ["record", "--file", str(recording)])
+        self.start("evaluator", ["evaluator"])
+        self.start("mapper", ["mapper"])
+        self.start("pose_filter", ["pose-filter"])
 
     def start(self, name: str, argv: list[str], best_effort: bool = False) -> None:
         """Start ``swarmslam <argv>`` as service ``name``; a best-effort one (the monitor) may fail alone."""
@@ -334,6 +342,18 @@ class Launcher:
                 p.kill()
                 p.wait()
         self.hub.close()
+
+
+def scan_progress(bar: Any) -> Callable[[dict[str, Any]], None]:
+    """A ``supervise`` callback that advances a tqdm bar to the evaluator's scan (None: no bar)."""
+
+    def progress(statuses: dict[str, Any]) -> None:
+        if bar is not None and "evaluator" in statuses:
+            k = statuses["evaluator"]["scan"] + 1
+            if k > bar.n:
+                bar.update(k - bar.n)
+
+    return progress
 
 
 def finish_summary(res: RunResult, launcher: Launcher, wall: float, source: str = "sim") -> dict[str, Any]:

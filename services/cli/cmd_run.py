@@ -115,25 +115,17 @@ def launch(cfg, out: Path, source_argv: list[str], args: argparse.Namespace) -> 
     """Start recorder, evaluator, mapper, pose filter (and monitor), then the source; supervise; report."""
     from tqdm import tqdm
 
-    from swarmslam.services.launcher import RESTARTABLE, Launcher, finish_summary
+    from swarmslam.services.launcher import RESTARTABLE, Launcher, finish_summary, scan_progress
 
     restart = RESTARTABLE if getattr(args, "restart_on_failure", False) else ()
     launcher = Launcher(cfg, out, restart=restart)
     recording = out / "run.mcap"
     bar = None if args.quiet else tqdm(desc="scans", unit="scan", dynamic_ncols=True)
 
-    def progress(statuses: dict[str, Any]) -> None:
-        if bar is not None and "evaluator" in statuses:
-            k = statuses["evaluator"]["scan"] + 1
-            if k > bar.n:
-                bar.update(k - bar.n)
-
+    progress = scan_progress(bar)
     try:
         t0 = time.monotonic()
-        launcher.start("recorder", ["record", "--file", str(recording)])
-        launcher.start("evaluator", ["evaluator"])
-        launcher.start("mapper", ["mapper"])
-        launcher.start("pose_filter", ["pose-filter"])
+        launcher.start_consumers(recording)
         expect = CONSUMERS
         if args.viewer or args.save_rrd:
             mon = (
