@@ -92,9 +92,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "scan": I,
         "step": I,
         "t": F,
-        "pos_err": F,
-        "head_err_deg": F,
-        "best_pos_err": F,
+        # None where the scan's step has no truth (a gap in real data's reference)
+        "pos_err?": F,
+        "head_err_deg?": F,
+        "best_pos_err?": F,
         "nees?": F,
         "map_rmse?": F,
         "landmarks": I,

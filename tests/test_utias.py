@@ -119,7 +119,10 @@ def test_synthetic_recording_reprocesses_and_skips_steps_without_truth(synthetic
     assert summary["gated_measurements"] == 0
     assert "aligned_rmse_position_m" in summary
     metrics = read_recording(tmp_path / "re" / "run.mcap", topics=["metrics"]).messages
-    assert [decode("metrics", m.data)["scan"] for m in metrics] == [0, 1, 2]  # scan 3 is at a step without truth
+    got = [decode("metrics", m.data) for m in metrics]
+    assert [m["scan"] for m in got] == [0, 1, 2, 3]  # every scan has metrics (the source paces on them) ...
+    assert got[3]["pos_err"] is None and got[3]["nees"] is None  # ... scan 3's step has no truth: no pose error
+    assert all(m["pos_err"] is not None for m in got[:3])
 
 
 def _raw(path: Path) -> np.ndarray:

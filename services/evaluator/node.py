@@ -114,10 +114,9 @@ class EvaluatorNode:
                 self.scan_pose[p["scans"] - 1] = {"pos": pos, "head": head, "best": best, "nees": value}
         while self.next_scan in self.maps and self.next_scan in self.scan_pose:
             m, sp = self.maps.pop(self.next_scan), self.scan_pose.pop(self.next_scan)
-            if sp is None:  # no truth at the scan's step: the map counts, there is no error to publish
-                self._absorb_map(m)
-            else:
-                out.append(("metrics", self._metrics(m, sp)))
+            # every scan gets its metrics, without pose errors where its step has no truth: the
+            # source paces itself on them, so a long gap in the reference must not hold it back
+            out.append(("metrics", self._metrics(m, sp)))
             self.next_scan += 1
         e = self.end
         complete = e is not None and self.next_step > e["step"] and self.next_scan >= e["scans"]
@@ -143,17 +142,18 @@ class EvaluatorNode:
         self.last_r = m["r"]
         self.gated += int(m["stats"].get("gated", 0))
 
-    def _metrics(self, m: dict[str, Any], sp: dict[str, Any]) -> dict[str, Any]:
+    def _metrics(self, m: dict[str, Any], sp: dict[str, Any] | None) -> dict[str, Any]:
+        """A scan's metrics; ``sp`` None (no truth at the scan's step): the pose errors are None."""
         self._absorb_map(m)
-        assert self.truth_map is not None
+        assert self.map_errors is not None
         return {
             "scan": m["scan"],
             "step": m["step"],
             "t": m["t"],
-            "pos_err": sp["pos"],
-            "head_err_deg": float(np.degrees(sp["head"])),
-            "best_pos_err": sp["best"],
-            "nees": sp["nees"],
+            "pos_err": None if sp is None else sp["pos"],
+            "head_err_deg": None if sp is None else float(np.degrees(sp["head"])),
+            "best_pos_err": None if sp is None else sp["best"],
+            "nees": None if sp is None else sp["nees"],
             "map_rmse": self.map_errors.rmse(),
             "landmarks": len(self.map_est),
         }

@@ -573,9 +573,13 @@ class RerunBridge:
         k = msg["scan"]
         self.scan = max(self.scan, k)
         self._at(k, msg["t"])
-        self._scalar("plots/position_error/mean", msg["pos_err"])
-        self._scalar("plots/position_error/best", msg["best_pos_err"])
-        self._scalar("plots/heading_error/mean", msg["head_err_deg"])
+        for path, name in (
+            ("plots/position_error/mean", "pos_err"),
+            ("plots/position_error/best", "best_pos_err"),
+            ("plots/heading_error/mean", "head_err_deg"),
+        ):
+            if msg.get(name) is not None:  # None: no truth at this scan
+                self._scalar(path, msg[name])
         est = self.poses.get(msg["step"])
         if est is not None:
             cov = est[1]
