@@ -310,6 +310,9 @@ def test_config_from_args_takes_a_base(cfg: RunConfig) -> None:
     varied = config_from_args(p.parse_args(["--particles", "8", "--seed", "4"]), base=cfg)
     assert (varied.filter.particles, varied.seed) == (8, 4)
     assert dataclasses.replace(varied, seed=cfg.seed, filter=cfg.filter) == cfg
+    stat = config_from_args(p.parse_args(["--variant", "nf-pso", "--r-statistic", "innovation"]), base=cfg)
+    assert (stat.filter.variant, stat.filter.r_statistic) == ("nf-pso", "innovation")
+    assert config_from_args(p.parse_args(["--particles", "8"]), base=stat).filter.r_statistic == "innovation"
 
 
 def test_every_option_has_help() -> None:

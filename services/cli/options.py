@@ -81,6 +81,13 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         help="measurement covariance R: fixed, ANFIS-adapted, or covariance matching",
     )
     g.add_argument(
+        "--r-statistic",
+        choices=["paired", "innovation"],
+        help="what the R adaptation matches (anfis, covmatch): 'paired' differences of a landmark's "
+        "innovations, which cancel map and pose error (default), or the paper's raw 'innovation's; "
+        "on the MRCLAM data persistent range errors cancel in the pairs and R falls to its floor",
+    )
+    g.add_argument(
         "--gate",
         type=gate_type,
         metavar="P|off",
@@ -137,6 +144,7 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
         "pso_max_iter": args.pso_max_iter,
         "pso_threshold_quantile": args.pso_threshold,
         "adapt_r": args.adapt_r,
+        "r_statistic": getattr(args, "r_statistic", None),
         "known_map": args.known_map,
         "gate_probability": gate if isinstance(gate, float) else None,
     }
@@ -149,6 +157,7 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
                 "swarms",
                 "pso_max_iter",
                 "pso_threshold_quantile",
+                "r_statistic",
                 "known_map",
                 "gate_probability",
             )
