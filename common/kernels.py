@@ -22,7 +22,7 @@ def wrap1(a: float) -> float:
     """One angle to [-pi, pi] exactly as ``models.wrap`` does (numpy's mod 2 pi, then shift).
 
     Inside (-2 pi, 2 pi) numpy's mod is a itself or a + 2 pi, so the costly fmod is skipped there;
-    the result is bit for bit the same (tests/test_models.py).
+    the result is bit for bit the same (tests/test_kernels.py).
     """
     if not (-TWO_PI < a < TWO_PI):  # also NaN
         r = np.fmod(a, TWO_PI)
@@ -62,16 +62,6 @@ def predict_noisy(
         a = u0 + chol[0, 0] * normals[i, 0] + chol[0, 1] * normals[i, 1]
         b = u1 + chol[1, 0] * normals[i, 0] + chol[1, 1] * normals[i, 1]
         _move(poses, out, i, a, b, model, wheelbase, dt)
-    return out
-
-
-@njit(cache=True)
-def predict_mean(poses: np.ndarray, u0: float, u1: float, model: int, wheelbase: float, dt: float) -> np.ndarray:
-    """Each particle moved by the noise-free control (Gaussian-proposal samplers)."""
-    m = poses.shape[0]
-    out = np.empty((m, 3))
-    for i in range(m):
-        _move(poses, out, i, u0, u1, model, wheelbase, dt)
     return out
 
 
@@ -333,7 +323,6 @@ def warm_up() -> None:
     eye2, pv = np.eye(2), np.zeros((2, 3, 3))
     z, lm, cov = np.array([[5.0, 0.1]]), np.full((2, 1, 2), 3.0), np.broadcast_to(eye2, (2, 1, 2, 2)).copy()
     predict_noisy(poses, 1.0, 0.0, np.zeros((2, 2)), eye2, 0, 4.0, 0.1)
-    predict_mean(poses, 1.0, 0.0, 0, 4.0, 0.1)
     predict_with_covariance(poses, pv, 1.0, 0.0, eye2, 0, 4.0, 0.1)
     pose_moments(poses, w)
     scan_terms(poses, z, lm, cov, eye2, np.inf)

@@ -33,13 +33,10 @@ def test_predict_kernels_match_the_numpy_motion_models(model):
     noisy = u + normals @ chol.T
     if model == 0:
         want = bicycle_predict(poses, noisy[:, 0], noisy[:, 1], 4.0, 0.025)
-        mean = bicycle_predict(poses, u[0], u[1], 4.0, 0.025)
     else:
         want = unicycle_predict(poses, noisy[:, 0], noisy[:, 1], 0.025)
-        mean = unicycle_predict(poses, u[0], u[1], 0.025)
     got = K.predict_noisy(poses, u[0], u[1], normals, chol, model, 4.0, 0.025)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(K.predict_mean(poses, u[0], u[1], model, 4.0, 0.025), mean, rtol=0, atol=1e-12)
 
 
 def test_pose_moments_match_the_weighted_circular_mean_and_covariance():
