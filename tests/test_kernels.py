@@ -98,7 +98,7 @@ def test_lazy_resampling_gives_exactly_the_eager_copies():
     covs = a @ np.swapaxes(a, -1, -2)
     lazy.insert(np.arange(n), means, covs)
     eager_m, eager_c = means.copy(), covs.copy()
-    for scan in range(3 * step.HISTORY + 5):
+    for scan in range(200):
         anc = np.sort(rng.integers(0, m, m))
         lazy.reorder(anc)
         eager_m, eager_c = eager_m[anc], eager_c[anc]

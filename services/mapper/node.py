@@ -175,7 +175,7 @@ class MapperNode:
                 "landmark_ids": st["ids"],
                 "means": st["means"],
                 "covs": st["covs"],
-                "capacity": int(maps.means.shape[1]),
+                "capacity": maps.capacity,
                 "adapter": self.adapter.state(),
                 "w_prior": self.w_prior.copy(),
                 "next_scan": self.k,

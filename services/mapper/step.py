@@ -19,7 +19,8 @@ from swarmslam.services.mapper.ekf import EkfUpdate, ekf_update
 KNOWN_MAP_VARIANCE = 1e-10  # m², "negligible": the known-map mode measures the pose filter alone
 
 
-HISTORY = 32  # resamplings remembered before every column is brought up to date at once
+HISTORY_FACTOR = 6  # all columns are brought up to date once (resamplings pending)² ≥ this × map size
+HISTORY_MIN = 8
 
 
 class LandmarkMaps:
@@ -29,8 +30,10 @@ class LandmarkMaps:
     history, and a column (landmark) is brought up to date only when it is next read or written,
     through the composition of the ancestor arrays since it was last current (row i now is row
     a_g[a_g+1[... a_now-1[i]]] of generation g). A scan so costs what its re-observed landmarks cost,
-    not the whole map's copy; every ``HISTORY`` resamplings all columns are brought up to date
-    (one full copy) so the history stays short. The values are exactly those an eager copy gives.
+    not the whole map's copy. With h resamplings pending, composing costs about h·M per touched
+    group and a full copy about 6·C·M, so all columns are brought up to date (one full copy) once
+    h² ≥ ``HISTORY_FACTOR`` · C (and h ≥ ``HISTORY_MIN``): both parts then cost about √C per scan
+    instead of C. The values are exactly those an eager copy gives.
     ``means`` and ``covs`` as attributes are always current.
     """
 
@@ -71,6 +74,11 @@ class LandmarkMaps:
     @property
     def size(self) -> int:
         return len(self.ids)
+
+    @property
+    def capacity(self) -> int:
+        """Columns allocated (at least ``size``; doubles as landmarks are added)."""
+        return int(self._means.shape[1])
 
     @property
     def generation(self) -> int:
@@ -187,7 +195,8 @@ class LandmarkMaps:
     def reorder(self, ancestors: np.ndarray) -> None:
         """Resample: particle i's maps become copies of particle ancestors[i]'s (applied lazily)."""
         self._history.append(np.array(ancestors, dtype=np.int64))
-        if len(self._history) >= HISTORY:
+        h = len(self._history)
+        if h >= HISTORY_MIN and h * h >= HISTORY_FACTOR * self.size:
             self._bring_all()
 
     def estimate(self, ids: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
