@@ -17,6 +17,7 @@ from swarmslam.common.messages import OUTPUT_TOPICS
 from swarmslam.common.recording import read_recording
 from swarmslam.services.offline import run_offline
 from tests.conftest import short_config
+from tests.waiting import wait_for_data
 
 
 def outputs(cfg) -> dict[str, list[bytes]]:
@@ -103,7 +104,7 @@ def test_killed_mapper_stops_the_run_and_is_named(tmp_path):
                     mapper = c
             time.sleep(0.2)
         assert mapper is not None, "mapper process not found"
-        time.sleep(4.0)  # mid-run
+        wait_for_data(out, 150_000)  # mid-run, whatever the start-up took on a loaded machine
         os.kill(mapper.pid, signal.SIGKILL)
         t_kill = time.monotonic()
         text, _ = p.communicate(timeout=30)

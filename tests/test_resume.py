@@ -43,6 +43,7 @@ from swarmslam.services.resume import (
 )
 from swarmslam.services.service import serve_node
 from tests.conftest import short_config
+from tests.waiting import wait_for_data
 
 NODES = {"pose_filter": PoseFilterNode, "mapper": MapperNode}
 
@@ -276,15 +277,6 @@ def find_service(p: subprocess.Popen, service: str, exclude: int | None = None, 
                 return c
         time.sleep(0.1)
     raise AssertionError(f"{service} process not found")
-
-
-def wait_for_data(out: Path, size: int) -> None:
-    """Until the recording has ``size`` bytes: progress measured by the data, not by a loaded clock
-    (the whole run records about 730 kB)."""
-    mcap = out / "run.mcap"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (mcap.exists() and mcap.stat().st_size > size):
-        time.sleep(0.05)
 
 
 @pytest.fixture(scope="module")
