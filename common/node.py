@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
+from swarmslam.common.messages import keyframe_topic
+
 Output = tuple[str, dict[str, Any]]
 
 
@@ -113,3 +115,13 @@ def counts(keyframe: dict[str, Any], name: str, topics: tuple[str, ...]) -> dict
             raise InputError(f"keyframe field {name!r} names {k!r}: {v!r}, not a count for one of {topics}")
         out[k] = v
     return out
+
+
+def resumed_counts(keyframe: dict[str, Any], node: Any) -> tuple[dict[str, int], dict[str, int]]:
+    """The input and output counts a node restored from ``keyframe`` goes on with: the keyframe's,
+    checked, with the keyframe itself counted among the outputs."""
+    consumed = counts(keyframe, "inputs", node.inputs)
+    sent = counts(keyframe, "sent", node.outputs)
+    topic = keyframe_topic(node.name)
+    sent[topic] = sent.get(topic, 0) + 1
+    return consumed, sent

@@ -24,7 +24,7 @@ from swarmslam.common import state as saved
 from swarmslam.common.config import RunConfig
 from swarmslam.common.messages import keyframe_topic
 from swarmslam.common.models import gate_threshold
-from swarmslam.common.node import InputError, Output, count_outputs, counts, sent_with
+from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
 from swarmslam.services.mapper.adapt_r import make_adapter
 from swarmslam.services.mapper.step import LandmarkMaps, gate_counts
 
@@ -201,13 +201,10 @@ class MapperNode:
         if next_scan != keyframe["scan"] + 1 or len(set(ids.tolist())) != len(ids):
             raise saved.StateError(f"keyframe of scan {keyframe['scan']} is inconsistent (next scan, landmark ids)")
         self.adapter.load_state(saved.field(st, "adapter"))
-        maps = LandmarkMaps(m)
-        maps.means, maps.covs = np.zeros((m, capacity, 2)), np.zeros((m, capacity, 2, 2))
+        maps = LandmarkMaps(m, capacity)
         maps.insert(ids, means, covs)
         self.maps = maps
         self.w_prior, self.k, self.prior_sent = w_prior, next_scan, False
         self.scans, self.particles = {}, {}
-        self.consumed = counts(keyframe, "inputs", self.inputs)
-        self.sent = counts(keyframe, "sent", self.outputs)
-        self.sent[keyframe_topic(self.name)] = self.sent.get(keyframe_topic(self.name), 0) + 1
+        self.consumed, self.sent = resumed_counts(keyframe, self)
         return dict(self.sent)

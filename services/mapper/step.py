@@ -43,33 +43,21 @@ class LandmarkMaps:
         self.ids: list[int] = []
         self._sorted_ids = np.zeros(0, dtype=np.int64)  # the slot table as sorted arrays, for lookups
         self._sorted_slots = np.zeros(0, dtype=np.int64)
-        self._set_arrays(np.zeros((particles, capacity, 2)), np.zeros((particles, capacity, 2, 2)))
-
-    def _set_arrays(self, means: np.ndarray, covs: np.ndarray) -> None:
-        self._means, self._covs = means, covs
+        self._means = np.zeros((particles, capacity, 2))
+        self._covs = np.zeros((particles, capacity, 2, 2))
         self._history: list[np.ndarray] = []
         self._base = 0  # resampling count of _history[0]
-        self._gen = np.zeros(means.shape[1], dtype=np.int64)  # resampling count each column is current at
+        self._gen = np.zeros(capacity, dtype=np.int64)  # resampling count each column is current at
 
     @property
     def means(self) -> np.ndarray:
         self._bring_all()
         return self._means
 
-    @means.setter
-    def means(self, value: np.ndarray) -> None:
-        self._bring_all()
-        self._set_arrays(value, self._covs if self._covs.shape[1] == value.shape[1] else np.zeros(value.shape + (2,)))
-
     @property
     def covs(self) -> np.ndarray:
         self._bring_all()
         return self._covs
-
-    @covs.setter
-    def covs(self, value: np.ndarray) -> None:
-        self._bring_all()
-        self._set_arrays(self._means, value)
 
     @property
     def size(self) -> int:

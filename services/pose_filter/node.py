@@ -23,7 +23,7 @@ from swarmslam.common import state as saved
 from swarmslam.common.config import RunConfig
 from swarmslam.common.messages import keyframe_topic
 from swarmslam.common.models import MotionModel
-from swarmslam.common.node import InputError, Output, count_outputs, counts, sent_with
+from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
 from swarmslam.services.pose_filter.likelihood import ScanObservation
 from swarmslam.services.pose_filter.step import PoseFilter, pose_estimate
 
@@ -174,9 +174,7 @@ class PoseFilterNode:
         self.pf.poses, self.pf.logw, self.pf.pv, self.pf.scans = poses, logw, pv, scans
         self.next_step, self.done, self.pending = next_step, done, None
         self.controls, self.scans, self.priors = {}, {}, {}
-        self.consumed = counts(keyframe, "inputs", self.inputs)
-        self.sent = counts(keyframe, "sent", self.outputs)
-        self.sent[keyframe_topic(self.name)] = self.sent.get(keyframe_topic(self.name), 0) + 1
+        self.consumed, self.sent = resumed_counts(keyframe, self)
         return dict(self.sent)
 
 
