@@ -10,6 +10,8 @@ Every variant runs on the same seeds, so for a given seed all see the same noisy
 Variants: ``static`` (FastSLAM 1.0, R fixed at the scenario's filter value), ``anfis`` and
 ``covmatch`` (FastSLAM 1.0 with that rule, ``FilterConfig.r_statistic`` = paired); a suffix
 ``-innovation`` selects the paper's raw innovation statistic instead (services/mapper/anfis_r.py).
+``static-true`` is the control: static R, but set to the simulator's true R from the start (what an
+adaptation that reaches the truth would end at), so it shows what reaching the truth is worth.
 The first table gives the final R as standard deviations (median and quartiles over seeds) and
 its relative error against the truth, |σ̂/σ - 1| (median, and the runs within 15 % on both
 elements); the second ``rmse_position_m`` with the win rate and a Wilcoxon signed-rank p-value
@@ -20,6 +22,7 @@ quartiles over seeds) from the per-scan map messages.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from typing import Any
@@ -36,6 +39,8 @@ RULES = {"static": "fastslam1", "anfis": "anfis", "covmatch": "covmatch"}
 
 def filter_for(name: str, args: argparse.Namespace) -> FilterConfig:
     """The FilterConfig of variant ``name`` (``anfis-innovation``: anfis on raw innovations)."""
+    if name == "static-true":
+        return make_filter_config("fastslam1", particles=args.particles, known_map=args.known_map)
     rule, _, statistic = name.partition("-")
     if rule not in RULES or statistic not in ("", "paired", "innovation"):
         raise SystemExit(f"unknown variant {name!r}: use static, anfis or covmatch, optionally -innovation")
@@ -52,11 +57,14 @@ def filter_for(name: str, args: argparse.Namespace) -> FilterConfig:
 
 def run_one(name: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
     """One offline run: its summary, wall time, and R per scan as (t, σr m, σθ deg) rows."""
+    scenario = load_scenario(args.scenario)
+    if name == "static-true":  # the filter's R is the truth (None: take the simulator's)
+        scenario = dataclasses.replace(scenario, filter_sigma_r=None, filter_sigma_b_deg=None)
     cfg = RunConfig(
         run_id=f"{name}-{seed}",
         seed=seed,
         world=args.world,
-        scenario=load_scenario(args.scenario),
+        scenario=scenario,
         filter=filter_for(name, args),
     )
     r_rows: list[tuple[float, float, float]] = []

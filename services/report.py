@@ -860,6 +860,7 @@ def claim_d(data: ExperimentData, prop: str | None, base: str, fig: Figures) -> 
                 checks.append((f"M = {m}: {a} (adapted R) has a lower RMSE than {b} (static R)", v))
                 heads.append(f"M = {m}: RMSE {_f(ps.median_a)} vs {_f(ps.median_b)} m, p = {_p(ps.wilcoxon_p)}")
             comp.append(_paired_row(f"{a} vs {b}, M = {m}", ps, v, counted=counted))
+    control = _true_r_control(data, sc)
     c = data.scenario_config(sc).get("scenario", {})
     body = [
         f"Scenario `{sc}`: the truth is σr = {_f(c.get('sigma_r'))} m, σθ = {_f(c.get('sigma_b_deg'))}°, every "
@@ -876,6 +877,7 @@ def claim_d(data: ExperimentData, prop: str | None, base: str, fig: Figures) -> 
         if comp
         else "",
         "\n" + _checks_md(checks),
+        control,
         _img(fig.r_sigma(sc), f"R over time {sc}"),
     ]
     for m in data.particles:
@@ -883,6 +885,65 @@ def claim_d(data: ExperimentData, prop: str | None, base: str, fig: Figures) -> 
         body.append(_img(fig.pose_error(sc, m), f"pose error {sc} M={m}"))
     title = f"(d) with a wrong R the ANFIS drives R to the truth and {prop} beats static R"
     return ClaimResult("d", title, combine(checks), checks, "".join(body), "; ".join(heads) or "no runs")
+
+
+FILTER_R_FIELDS = ("name", "description", "filter_sigma_r", "filter_sigma_b_deg")
+"""Scenario fields that do not change the simulator: two scenarios equal in all others see the same noise."""
+
+
+def true_r_twin(data: ExperimentData, sc: str) -> str | None:
+    """A scenario of the experiment with the simulator of ``sc`` whose filter starts at the true R, if any."""
+    ref = {k: v for k, v in data.scenario_config(sc).get("scenario", {}).items() if k not in FILTER_R_FIELDS}
+    if not ref:
+        return None
+    for other in data.scenarios:
+        c = data.scenario_config(other).get("scenario", {})
+        same_sim = {k: v for k, v in c.items() if k not in FILTER_R_FIELDS} == ref
+        if other != sc and same_sim and c.get("filter_sigma_r") is None and c.get("filter_sigma_b_deg") is None:
+            return other
+    return None
+
+
+def _true_r_control(data: ExperimentData, sc: str) -> str:
+    """What reaching the truth is worth: each static-R method with the true R against the wrong one, by seed.
+
+    The twin scenario has the same simulator, so seed for seed it is the same run with only the filter's
+    R changed. Not part of the verdict: it says whether the claim can hold at all, since an adaptation
+    that reaches the truth ends where the true-R filter starts.
+    """
+    twin = true_r_twin(data, sc)
+    if twin is None:
+        return ""
+    rows = []
+    for m in data.particles:
+        for meth in data.methods:
+            if VARIANTS.get(data.variant_of.get(meth, ""), {}).get("adapt_r") != "static":
+                continue
+            a, b = data.by_seed(twin, meth, m, "rmse_position_m"), data.by_seed(sc, meth, m, "rmse_position_m")
+            if a and b:
+                ps = paired_stats(a, b)
+                rows.append(_paired_row(f"{meth}, M = {m}", ps, comparison_verdict(ps), counted=False))
+    if not rows:
+        return ""
+    return (
+        f"\nControl: the static-R methods with the true R from the start (scenario `{twin}`: the same simulator, "
+        f"so the same noise seed for seed) against the wrong R they keep in `{sc}`. An adaptation that reaches "
+        "the truth ends where the true-R filter starts, so the claim needs the true R to be the better one to "
+        "have ('confirmed' in this table).\n\n"
+        + _table(
+            [
+                "",
+                "pairs",
+                "wrong R median [IQR]",
+                "true R median [IQR]",
+                "median diff",
+                "win rate",
+                "Wilcoxon p",
+                "verdict",
+            ],
+            rows,
+        )
+    )
 
 
 def _consistency(r: dict[str, Any]) -> float | None:

@@ -136,6 +136,19 @@ def test_report_renders_figures_and_verdicts(tiny: tuple[Path, E.ExperimentResul
     assert (out / R.GROUPS_CSV).exists()
 
 
+def test_report_pairs_a_wrong_r_scenario_with_its_true_r_twin(tmp_path: Path) -> None:
+    specs = E.make_specs(["paper", "paper-wrong-r", "bailey"], ["fastslam1"], [3], runs=2)
+    E.run_experiment(specs, tmp_path, world="small", loops=1, workers=2, progress=False)
+    data = R.ExperimentData(tmp_path)
+    assert R.true_r_twin(data, "paper-wrong-r") == "paper"  # same simulator, filter at the true R
+    assert R.true_r_twin(data, "paper") is None  # its only same-simulator scenario starts from a wrong R
+    assert R.true_r_twin(data, "bailey") is None  # another simulator: no paired control
+    assert cli.main(["report", str(tmp_path)]) == 0
+    text = (tmp_path / R.REPORT_NAME).read_text()
+    assert "Control: the static-R methods with the true R" in text
+    assert re.search(r"\| fastslam1, M = 3 \| 2 \| .* \| \(inconclusive\) \|", text)
+
+
 def test_paired_statistics_on_a_hand_made_table() -> None:
     a = {s: 10.0 for s in range(1, 7)}
     b = {s: 10.0 + s for s in range(1, 7)}  # a better on every seed by 1..6
