@@ -142,8 +142,9 @@ def calibrate(data: MrclamRobot, delay: float = 0.2, window: float = 5.0) -> dic
     and heading change on the commanded ones; ``sigma_displacement`` and ``sigma_turn_deg`` are the
     standard deviations of the residuals over windows in which the robot was commanded to move,
     divided by √window (noise per √s). Sensor: range and bearing residuals against the Vicon pose
-    and the landmark truth: robust σ (1.4826 × median absolute deviation), and the share of ranges
-    more than 0.4 m short (the gross outliers).
+    and the landmark truth: robust σ (1.4826 × median absolute deviation), the share of ranges
+    more than 0.4 m short (the gross outliers), and without those the :func:`variogram` of the
+    errors at the lags :data:`VARIOGRAM_LAGS_S` (how much of the noise persists between sightings).
     """
     t = data.odometry_ticks / 1e6 + delay
     v, w = data.odometry[:, 0], data.odometry[:, 1]
@@ -181,6 +182,16 @@ def calibrate(data: MrclamRobot, delay: float = 0.2, window: float = 5.0) -> dic
     def robust(e: np.ndarray) -> float:
         return float(1.4826 * np.median(np.abs(e - np.median(e))))
 
+    good = er > -0.4  # the gross outliers out, as the gate takes them out of the filter
+    lagged = {
+        f"{name}_lag{lag:g}s": value
+        for lag in VARIOGRAM_LAGS_S
+        for name, value in zip(
+            ("variogram_r", "variogram_b_deg"),
+            variogram(mt[ok][good], subject[ok][good], er[good], eb[good], lag),
+            strict=True,
+        )
+    }
     return {
         "speed_scale": speed_scale,
         "turn_scale": turn_scale,
@@ -190,7 +201,37 @@ def calibrate(data: MrclamRobot, delay: float = 0.2, window: float = 5.0) -> dic
         "sigma_b_deg_robust": float(np.degrees(robust(eb))),
         "range_outliers": float(np.mean(er < -0.4)),
         "measurements": int(ok.sum()),
+        **lagged,
     }
+
+
+VARIOGRAM_LAGS_S = (0.0, 2.0, 5.0, 20.0)
+
+
+def variogram(t: np.ndarray, landmark: np.ndarray, er: np.ndarray, eb: np.ndarray, lag: float) -> tuple[float, float]:
+    """√(½ E[(e' - e)²]) of the range (m) and bearing (deg) errors over sightings of one landmark.
+
+    Each sighting at time t is paired with the next sighting of the same landmark more than ``lag``
+    seconds later (and less than ``lag`` + 1 s): lag 0 is the consecutive sighting the paired R
+    statistic differences. For white noise every lag gives the noise σ; a value rising with the lag
+    means errors that persist from sighting to sighting, which such differences cancel.
+    """
+    first, second = [], []
+    for k in np.unique(landmark):
+        idx = np.flatnonzero(landmark == k)
+        tk = t[idx]
+        j = np.searchsorted(tk, tk + lag, side="right")  # the first sighting more than lag later
+        has = j < len(tk)
+        has[has] &= tk[j[has]] - tk[has] < lag + 1.0
+        first.append(idx[has])
+        second.append(idx[j[has]])
+    a, b = np.concatenate(first), np.concatenate(second)
+    if len(a) == 0:
+        return float("nan"), float("nan")
+    return (
+        float(np.sqrt(0.5 * np.mean((er[b] - er[a]) ** 2))),
+        float(np.degrees(np.sqrt(0.5 * np.mean(wrap(eb[b] - eb[a]) ** 2)))),
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

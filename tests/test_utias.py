@@ -192,3 +192,38 @@ def test_rigid_alignment_recovers_a_rotated_and_shifted_estimate():
     for key in ("aligned_rmse_position_m", "aligned_rmse_heading_deg", "aligned_map_rmse_m"):
         assert out[key] < 1e-9
     assert aligned_errors({6: est_map[6]}, truth_map, est_path, true_path) is None  # one landmark: no rotation
+
+
+def _utias_compare():  # benchmarks/ is not a package: load the script as a module
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "utias_compare.py"
+    spec = importlib.util.spec_from_file_location("utias_compare", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_variogram_tells_white_noise_from_noise_that_persists() -> None:
+    uc = _utias_compare()
+    rng = np.random.default_rng(3)
+    t = np.tile(np.arange(0.0, 600.0, 0.5), 2)  # two landmarks, each seen every 0.5 s for 10 minutes
+    lm = np.repeat([6, 7], len(t) // 2)
+    white = rng.normal(0.0, 0.1, t.size)
+    # AR(1) with a 10 s time constant and the same 0.1 stationary σ: what the MRCLAM ranges look like
+    a = np.exp(-0.5 / 10.0)
+    ar = np.empty(t.size)
+    for k in range(t.size):
+        ar[k] = (
+            rng.normal(0.0, 0.1)
+            if k % (t.size // 2) == 0
+            else a * ar[k - 1] + rng.normal(0.0, 0.1 * np.sqrt(1 - a * a))
+        )
+    for lag in (0.0, 5.0, 20.0):
+        r, b = uc.variogram(t, lm, white, np.radians(white * 10), lag)
+        assert r == pytest.approx(0.1, rel=0.1) and b == pytest.approx(1.0, rel=0.1)  # white: σ at every lag
+    r0 = uc.variogram(t, lm, ar, ar, 0.0)[0]
+    r20 = uc.variogram(t, lm, ar, ar, 20.0)[0]
+    assert r0 == pytest.approx(0.1 * np.sqrt(1 - a), rel=0.15)  # √(1 - ρ(0.5 s)) σ ≈ 0.16 σ
+    assert r20 == pytest.approx(0.1 * np.sqrt(1 - np.exp(-20.5 / 10.0)), rel=0.15)
