@@ -203,3 +203,15 @@ def test_unknown_statistic_is_rejected() -> None:
     cfg = make_filter_config("anfis", r_statistic="median")
     with pytest.raises(ValueError, match="r_statistic"):
         make_adapter("anfis", R_TRUE, cfg)
+
+
+def test_run_and_reprocess_warn_when_an_adapted_r_ends_at_its_floor() -> None:
+    from swarmslam.services.cli.cmd_run import r_floor_warning
+
+    floor = (0.001, 0.01)  # FilterConfig's default: 1 mm, 0.01 rad = 0.573 deg
+    at_floor = {"adapt_r": "anfis", "r_final_sigma": [0.0101, 0.5730]}  # nf-pso on MRCLAM robot 2
+    text = r_floor_warning(at_floor, floor)
+    assert text is not None and "bearing sigma 0.573 deg" in text and "range" not in text.split("(")[1].split(")")[0]
+    assert r_floor_warning({"adapt_r": "covmatch", "r_final_sigma": [0.2, 1.0]}, floor) is None
+    assert r_floor_warning({"adapt_r": "static", "r_final_sigma": [0.001, 0.573]}, floor) is None  # not adapted
+    assert r_floor_warning({"adapt_r": "anfis", "r_final_sigma": None}, floor) is None  # no map: no R

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from swarmslam.common import messages
-from swarmslam.services.cli.cmd_run import TABLE, print_table
+from swarmslam.services.cli.cmd_run import TABLE, print_table, r_floor_warning
 from swarmslam.services.cli.options import add_run_options, config_from_args, warnings_to_stderr
 from swarmslam.services.replay_offline import (
     RECORDING_NAME,
@@ -77,6 +77,9 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--check compares the new recording with the old: it cannot go with --no-recording")
         summary = reprocess(rec, args.out, cfg, progress=args.progress, record=args.record)
     print_summary(summary)
+    warning = r_floor_warning(summary, cfg.filter.r_floor_sigma)
+    if warning:
+        print(f"  {warning}")
     out = Path(args.out)
     if args.record:
         print(f"  recording: {out / RECORDING_NAME}")

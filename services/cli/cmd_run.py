@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -79,6 +80,31 @@ def print_table(s: dict[str, Any], rows: list[tuple[str, str, str]]) -> None:
         print(f"  {label:24s} {text:>12s} {unit}")
 
 
+def r_floor_warning(s: dict[str, Any], floor_sigma: tuple[float, float]) -> str | None:
+    """A warning when an adapted R ended at its floor (``floor_sigma``: range m, bearing rad), else None.
+
+    At the floor the filter trusts the sensor as much as it is allowed to, and the χ² gate (if on)
+    then rejects good measurements: usually the adaptation's statistic has cancelled noise that
+    persists from one sighting to the next, as on the MRCLAM data.
+    """
+    final = s.get("r_final_sigma")
+    if s.get("adapt_r") in (None, "static") or not final:
+        return None
+    floor = (floor_sigma[0], math.degrees(floor_sigma[1]))
+    hit = [
+        f"{name} sigma {f:.3g} {unit}"
+        for name, unit, v, f in zip(("range", "bearing"), ("m", "deg"), final, floor, strict=True)
+        if v <= 1.01 * f
+    ]
+    if not hit:
+        return None
+    return (
+        f"warning: the adapted R ended at its floor ({', '.join(hit)}): the innovation statistic has probably "
+        "cancelled noise that persists between sightings (README, 'Real data'); compare with --adapt-r static "
+        "or --r-statistic innovation"
+    )
+
+
 def print_summary(s: dict[str, Any]) -> None:
     print(
         f"\nswarmslam run {s.get('run_id')}: {s.get('variant')} with {s.get('particles')} particles, "
@@ -148,6 +174,9 @@ def launch(cfg, out: Path, source_argv: list[str], args: argparse.Namespace) -> 
     s = finish_summary(res, launcher, wall)
     (out / "summary.json").write_text(json.dumps(s, indent=1, sort_keys=True))
     print_summary(s)
+    warning = r_floor_warning(s, cfg.filter.r_floor_sigma)
+    if warning:
+        print(f"  {warning}")
     print(f"  recording: {recording}\n  summary:   {out / 'summary.json'}")
     if res.code != 0:
         print(f"run failed: {res.reason} (service logs in {out})")
