@@ -99,7 +99,7 @@ def r_floor_warning(s: dict[str, Any], floor_sigma: tuple[float, float]) -> str 
     if not hit:
         return None
     return (
-        f"warning: the adapted R ended at its floor ({', '.join(hit)}): the innovation statistic has probably "
+        f"warning: the adapted R ended at its floor ({', '.join(hit)}): the adaptation's statistic has probably "
         "cancelled noise that persists between sightings (README, 'Real data'); compare with --adapt-r static "
         "or --r-statistic innovation"
     )
