@@ -212,4 +212,10 @@ def make_filter_config(variant: str = "fastslam1", **overrides: Any) -> FilterCo
         raise ValueError(f"unknown adapt_r {fc.adapt_r!r}: use static, anfis or covmatch")
     if fc.particles < 1 or fc.swarms < 1 or fc.swarms > fc.particles:
         raise ValueError("need particles >= 1 and 1 <= swarms <= particles")
+    if fc.sampler == "pso" and fc.weighting == "paper" and fc.particles // fc.swarms < 2:
+        raise ValueError(
+            "under the paper rule every PSO swarm needs at least 2 particles (a one-particle swarm never moves: "
+            f"its pbest and gbest are where it stands); {fc.particles} particles allow at most "
+            f"{fc.particles // 2} swarms, not {fc.swarms} (or use --weighting corrected)"
+        )
     return fc

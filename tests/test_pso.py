@@ -393,3 +393,12 @@ def test_corrected_rule_resets_pv_and_survives_a_singular_pv():
     assert np.all(res.pv == 0.0)
     assert np.all(np.isfinite(res.dlogw)) and np.all(np.isfinite(res.poses))
     np.testing.assert_allclose(res.poses[:, 1:], poses[:, 1:], atol=1e-3)  # stays inside the prior
+
+
+def test_a_one_particle_swarm_under_the_paper_rule_is_refused() -> None:
+    # measured: 5 particles in 5 swarms gave exactly FastSLAM 1.0's RMS error on 30 of 30 seeds
+    with pytest.raises(ValueError, match="at most 2 swarms, not 3"):
+        make_filter_config("pso", particles=5, swarms=3)
+    assert make_filter_config("pso", particles=5, swarms=2).swarms == 2
+    # the corrected rule's one-particle swarm still moves: it starts from a draw, with the prior mean as pbest
+    assert make_filter_config("pso", particles=5, swarms=5, weighting="corrected").swarms == 5

@@ -67,7 +67,12 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         choices=["paper", "corrected"],
         help="PSO weighting rule: the paper's likelihood, or the importance-corrected one",
     )
-    g.add_argument("--swarms", type=int, metavar="K", help="number of PSO sub-swarms (1 = the paper's single swarm)")
+    g.add_argument(
+        "--swarms",
+        type=int,
+        metavar="K",
+        help="number of PSO sub-swarms (1 = the paper's single swarm); under the paper rule each needs 2 or more particles",
+    )
     g.add_argument("--pso-max-iter", type=int, metavar="N", help="PSO iteration cap per scan")
     g.add_argument(
         "--pso-threshold",

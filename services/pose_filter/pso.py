@@ -15,7 +15,11 @@ S (particle i belongs to swarm i % S), each with its own gbest. Modulo rather th
 blocks, because resampling with a systematic scheme writes copies of one ancestor next to each
 other: modulo spreads the copies over the swarms, so each swarm sees the diversity of the set. Each
 swarm stops on its own once its gbest is below the threshold (it stays frozen while the others
-continue); S = 1 is the paper's text.
+continue); S = 1 is the paper's text. Under the ``paper`` rule a swarm needs two particles or more:
+one alone has its pbest and gbest where it stands and never moves (make_filter_config refuses it;
+measured with 5 swarms of 1: exactly FastSLAM 1.0's error on 30 of 30 seeds). Under ``corrected``
+5 swarms of 1 (each particle searching its own posterior) were no better than one swarm: 6.21
+against FastSLAM 1.0's 6.54 m, 17 of 30 wins, p = 0.56 (tuning seeds 101-130).
 
 **Stop rule.** A swarm stops when its best fitness falls below the χ² quantile
 ``cfg.pso_threshold_quantile`` with 2K degrees of freedom (K re-observed landmarks), or after
