@@ -60,7 +60,11 @@ Tuned on seeds 101-130 (not the reported ones), Bailey's map, 2 loops, 5 particl
 made the paper rule fire twice as often (238 vs 112 scans of 2172) with the same median (5.56 vs
 5.55 m) and more runs over 10 m (5 vs 1 of 20); 0.999 was worse (9.1 vs 7.1 m on 10 seeds);
 0.5, about DESIGN.md §7's 2K, fired on 38 % of the scans and was no better either (30 seeds: 6.86
-against FastSLAM 1.0's 6.54 m, 14 wins, Wilcoxon p = 0.47, 9 against 5 runs over 10 m). An
+against FastSLAM 1.0's 6.54 m, 14 wins, Wilcoxon p = 0.47, 9 against 5 runs over 10 m).
+Moving each particle to its final swarm position (eq. 28 read literally) rather than its pbest
+looked promising on those seeds (5.92 against 6.54 m, 19 of 30 wins, p = 0.15; pbest: 5.63 m, 17
+wins, p = 0.43) and vanished on the held-out seeds 1-50 (6.18 against 6.39 m, 23 of 50 wins,
+p = 0.91), so pbest stays. An
 iteration cap of 3 was worse for the paper rule (8.4 vs 7.1 m, 10 seeds) and 30 no better
 (5.94 vs 5.55 m, 20 seeds) at up to three times the iterations. The corrected rule was flat
 across all of these (6.1-7.0 m). Measured with ``benchmarks/pso_compare.py`` on the reported
