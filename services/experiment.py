@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -89,6 +90,7 @@ ID_COLUMNS = (
     "error",
     "wall_s",
     "cpu_s",
+    "git_revision",
     "diverged",
 )
 METRICS = (
@@ -495,8 +497,17 @@ def execute_run(key: str, spec: dict[str, Any], config: dict[str, Any], out_dir:
         record["traceback"] = traceback.format_exc()
     record["wall_s"] = time.perf_counter() - t0
     record["cpu_s"] = time.process_time() - c0  # this process's CPU time: the load-independent cost
+    record["git_revision"] = _revision()
     _write_json(out / RUNS_DIR / f"{key}.json", record)
     return record
+
+
+@functools.lru_cache(maxsize=1)
+def _revision() -> str:
+    """The source revision this process runs (asked of git once per process)."""
+    from swarmslam.common.provenance import git_revision
+
+    return git_revision()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -692,12 +703,28 @@ def run_experiment(
             continue
         tasks.append((key, dataclasses.asdict(spec), run_config(spec, world, loops, key).to_dict()))
     t0 = time.perf_counter()
+    invocation = _log_invocation(
+        out, specs, world, note, loops, workers, divergence_bound_m, label, 0, skipped, [], 0.0, finished=False
+    )
     with single_threaded_blas():
         records = list(_execute_all(tasks, out, min(workers, max(len(tasks), 1)) if workers else 0, progress))
     wall = time.perf_counter() - t0
     failures = [(r["key"], r["error"]) for r in records if r["error"] is not None]
     _log_invocation(
-        out, specs, world, note, loops, workers, divergence_bound_m, label, len(records), skipped, failures, wall
+        out,
+        specs,
+        world,
+        note,
+        loops,
+        workers,
+        divergence_bound_m,
+        label,
+        len(records),
+        skipped,
+        failures,
+        wall,
+        finished=True,
+        replace=invocation,
     )
     csv_path, pq_path = write_results(out, divergence_bound_m)
     return ExperimentResult(
@@ -718,8 +745,15 @@ def _log_invocation(
     skipped: int,
     failures: list[tuple[str, str]],
     wall: float,
-) -> None:
-    from swarmslam.common.provenance import git_revision, versions
+    finished: bool,
+    replace: str | None = None,
+) -> str:
+    """Add an invocation to ``experiment.json``, or update the one with id ``replace``; returns its id.
+
+    An invocation is logged when it starts (``finished`` false) and again when it ends, so one that
+    was interrupted stays on record as unfinished.
+    """
+    from swarmslam.common.provenance import versions
 
     path = out / EXPERIMENT_FILE
     try:
@@ -727,8 +761,13 @@ def _log_invocation(
     except (OSError, ValueError):
         meta = {"invocations": []}
     meta.update(world=world, world_note=note, loops=loops, divergence_bound_m=bound)
+    ident = replace or f"{time.time():.6f}-{os.getpid()}"
+    kept = [i for i in meta["invocations"] if i.get("id") != ident]
+    meta["invocations"] = kept
     meta["invocations"].append(
         {
+            "id": ident,
+            "finished": finished,
             "label": label,
             "scenarios": sorted({s.scenario for s in specs}),
             "variants": sorted({s.variant for s in specs}),
@@ -743,11 +782,12 @@ def _log_invocation(
             "wall_s": wall,
             "cpu_count": os.cpu_count(),
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-            "git_revision": git_revision(),
+            "git_revision": _revision(),
             "versions": versions(),
         }
     )
     _write_json(path, meta)
+    return ident
 
 
 def load_records(out: str | Path) -> list[dict[str, Any]]:
@@ -781,6 +821,7 @@ def result_row(rec: Mapping[str, Any], divergence_bound_m: float = DIVERGENCE_BO
         "error": rec.get("error"),
         "wall_s": rec.get("wall_s"),
         "cpu_s": rec.get("cpu_s"),
+        "git_revision": rec.get("git_revision"),
         "diverged": None if final is None else bool(final > divergence_bound_m),
     }
     row.update({k: m.get(k) for k in METRICS})
@@ -827,7 +868,7 @@ def write_results(out: str | Path, divergence_bound_m: float = DIVERGENCE_BOUND_
         return csv_path, None
     ints = {"particles", "seed", "loops", "nees_undefined_scans", "landmarks_mapped", "scans", "steps"}
     ints |= {"resamples", "pso_fired_scans", "pso_iterations"}
-    strs = {"key", "scenario", "variant", "weighting", "method", "world", "error"}
+    strs = {"key", "scenario", "variant", "weighting", "method", "world", "error", "git_revision"}
     bools = {"ok", "diverged"}
     fields = [
         pa.field(

@@ -276,6 +276,14 @@ class ExperimentData:
         ms = self.particles if particles is None else [particles]
         return any(self.group(scenario, method, m) for m in ms)
 
+    def revisions(self) -> str:
+        """The source revisions the stored runs were made with, and how many runs each."""
+        counts: dict[str, int] = {}
+        for r in self.rows:
+            rev = r.get("git_revision") or "not recorded"
+            counts[rev] = counts.get(rev, 0) + 1
+        return ", ".join(f"{rev} ({n} runs)" for rev, n in sorted(counts.items(), key=lambda kv: -kv[1]))
+
     def scenario_config(self, scenario: str) -> dict[str, Any]:
         for rec_row in self.rows:
             if rec_row["scenario"] == scenario:
@@ -1083,8 +1091,12 @@ def _header(data: ExperimentData, out: Path, sc: str, prop: str | None, base: st
     meta = data.meta
     inv = meta.get("invocations", [])
     seeds = sorted({r["seed"] for r in data.rows})
-    wall = sum(i.get("wall_s", 0.0) for i in inv)
+    done = [i for i in inv if i.get("finished", True)]  # logged before 'finished' existed: only at the end
+    unfinished = len(inv) - len(done)
+    wall = sum(i.get("wall_s", 0.0) for i in done)
     run_wall = sum(r["wall_s"] or 0.0 for r in data.rows)
+    run_cpu = sum(r["cpu_s"] or 0.0 for r in data.rows)
+    revisions = data.revisions()
     lines = [
         f"# Monte Carlo experiment `{out.name}`\n\n",
         "Reproduces the claims of Havangi, Teshnehlab and Nekoui, *A Neuro-Fuzzy Multi Swarm FastSLAM "
@@ -1099,12 +1111,16 @@ def _header(data: ExperimentData, out: Path, sc: str, prop: str | None, base: st
         f"{seeds[0]}-{seeds[-1]} ({len(seeds)} per configuration at most); particles "
         f"{', '.join(map(str, data.particles))}; methods {', '.join(data.methods)}; proposed method "
         f"`{prop}`, baseline `{base}`; claims (a), (b), (e) tested on `{sc}`.\n",
-        f"- Wall time: {wall:.0f} s over {len(inv)} invocation(s) "
-        f"({', '.join(str(i.get('workers')) for i in inv)} workers; load average at the end "
-        f"{', '.join(_f((i.get('load_average') or [math.nan])[0], 1) for i in inv)} on "
-        f"{inv[-1].get('cpu_count') if inv else '?'} cores); the runs' own wall times add up to {run_wall:.0f} s "
-        f"(median {_f(quartiles(r['wall_s'] for r in data.ok)[1], 1)} s per run).\n",
-        f"- Source revision(s): {', '.join(sorted({i.get('git_revision', '?') for i in inv}))}.\n",
+        f"- Wall time: {wall:.0f} s over {len(done)} finished invocation(s) "
+        f"({', '.join(str(i.get('workers')) for i in done)} workers; load average at the end "
+        f"{', '.join(_f((i.get('load_average') or [math.nan])[0], 1) for i in done)} on "
+        f"{inv[-1].get('cpu_count') if inv else '?'} cores)"
+        + (f", and {unfinished} interrupted one(s) whose time is not known" if unfinished else "")
+        + f"; the runs' own wall times add up to {run_wall:.0f} s (median "
+        f"{_f(quartiles(r['wall_s'] for r in data.ok)[1], 1)} s per run), their CPU times to {run_cpu:.0f} s "
+        f"(median {_f(quartiles(r['cpu_s'] for r in data.ok if r['cpu_s'] is not None)[1], 1)} s).\n",
+        f"- Source revision(s) of the runs: {revisions}; of the invocations: "
+        f"{', '.join(sorted({i.get('git_revision', '?') for i in inv})) or 'none logged'}.\n",
         f"- A run *diverged* when its final position error exceeds {_f(data.bound, 1)} m.\n",
         "- Errors are those of the weighted particle mean; RMSE is over all control steps of a run; paired "
         "comparisons use the same seed (the simulator's noise depends on the seed alone). 2σ bounds are per "

@@ -136,6 +136,30 @@ def test_report_renders_figures_and_verdicts(tiny: tuple[Path, E.ExperimentResul
     assert (out / R.GROUPS_CSV).exists()
 
 
+def test_an_interrupted_invocation_stays_on_record(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    specs = E.make_specs(["bailey"], ["fastslam1"], [3], runs=1)
+
+    def interrupted(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(E, "_execute_all", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        E.run_experiment(specs, tmp_path, world="small", loops=1, workers=0, progress=False)
+    (first,) = json.loads((tmp_path / E.EXPERIMENT_FILE).read_text())["invocations"]
+    assert first["finished"] is False and first["runs_requested"] == 1
+    monkeypatch.undo()
+    res = E.run_experiment(specs, tmp_path, world="small", loops=1, workers=0, progress=False)
+    assert res.ran == 1
+    invocations = json.loads((tmp_path / E.EXPERIMENT_FILE).read_text())["invocations"]
+    assert [i["finished"] for i in invocations] == [False, True] and invocations[1]["ran"] == 1
+    (row,) = E.load_rows(tmp_path)
+    assert row["git_revision"] == invocations[1]["git_revision"] != ""  # each run names its source revision
+    assert cli.main(["report", str(tmp_path)]) == 0
+    header = (tmp_path / R.REPORT_NAME).read_text().split("## Verdicts")[0]
+    assert "over 1 finished invocation(s)" in header and "1 interrupted one(s)" in header
+    assert f"Source revision(s) of the runs: {row['git_revision']} (1 runs); of the invocations" in header
+
+
 def test_report_pairs_a_wrong_r_scenario_with_its_true_r_twin(tmp_path: Path) -> None:
     specs = E.make_specs(["paper", "paper-wrong-r", "bailey"], ["fastslam1"], [3], runs=2)
     E.run_experiment(specs, tmp_path, world="small", loops=1, workers=2, progress=False)
