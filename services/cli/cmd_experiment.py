@@ -57,8 +57,9 @@ def register(sub: Any) -> None:
         f"DIR/{RUNS_DIR}/<key>.json (configuration, metrics, wall time, or the error of a failed run) and "
         f"DIR/{TRACES_DIR}/<key>.npz (per-scan errors, 2-sigma bounds, NEES, R, paths, final map); a rerun skips "
         f"the stored runs (failed ones are retried), so an interrupted experiment resumes. Afterwards "
-        f"DIR/{RESULTS_PARQUET} and DIR/{RESULTS_CSV} hold one row per stored run, and DIR/{EXPERIMENT_FILE} the "
-        "settings and wall time of each invocation. The simulator's noise depends on the seed alone, so runs "
+        f"DIR/{RESULTS_PARQUET} and DIR/{RESULTS_CSV} hold one row per stored run (with the source revision that "
+        f"made it), and DIR/{EXPERIMENT_FILE} the settings and wall time of each invocation (one that was "
+        "interrupted stays listed as unfinished). The simulator's noise depends on the seed alone, so runs "
         "with the same seed are paired. Exits 1 when a run failed (its error is stored, and the next invocation "
         "retries it). Render the figures and verdicts with 'swarmslam report DIR'. "
         f"Presets: {presets}.",
