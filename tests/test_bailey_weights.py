@@ -2,25 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
 from swarmslam.services.pose_filter import weights as W
-
-
-def _bench():  # benchmarks/ is not a package: load the script as a module
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bailey_weights.py"
-    spec = importlib.util.spec_from_file_location("bailey_weights", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from tests.conftest import load_benchmark
 
 
 def test_linear_weights_agree_until_they_underflow_then_turn_nan() -> None:
-    bw = _bench()
+    bw = load_benchmark("bailey_weights")
     moderate = np.log([0.1, 0.2, 0.3, 0.4]) - 50.0  # exp() still representable
     np.testing.assert_allclose(bw.normalise_linear(moderate), W.normalise(moderate), rtol=1e-12)
     loop_closure = np.array([-800.0, -760.0, -900.0, -1000.0])  # every product underflows to 0
@@ -30,7 +19,7 @@ def test_linear_weights_agree_until_they_underflow_then_turn_nan() -> None:
 
 
 def test_the_swap_is_undone_after_the_block() -> None:
-    bw = _bench()
+    bw = load_benchmark("bailey_weights")
     shipped = W.normalise
     with bw.linear_weights(True):
         assert W.normalise is bw.normalise_linear

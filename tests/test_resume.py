@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import queue
 import signal
 import subprocess
 import sys
@@ -43,6 +42,7 @@ from swarmslam.services.resume import (
 )
 from swarmslam.services.service import serve_node
 from tests.conftest import short_config
+from tests.fakes import FakeBus
 from tests.waiting import wait_for_data
 
 NODES = {"pose_filter": PoseFilterNode, "mapper": MapperNode}
@@ -174,28 +174,15 @@ def test_a_keyframe_that_does_not_fit_is_refused(recordings):
         restore_node(MapperNode(config()), h)
 
 
-class FakeBus:
-    """Bus stand-in (tests/test_service_inputs.py's, plus queries answered from a History and a
-    peer restart announced through the liveliness callback)."""
+class ResumeBus(FakeBus):
+    """FakeBus plus queries answered by ``answer`` (a History) and a peer restart announced through
+    the liveliness callback."""
 
     def __init__(self, items: list[tuple[str, bytes]], answer=None, restarted: str | None = None) -> None:
-        self.run_id = "fake"
-        self.inbox: queue.Queue = queue.Queue()
-        for it in items:
-            self.inbox.put(it)
-        self.published: list[tuple[str, bytes]] = []
+        super().__init__(items)
         self.answer = answer
         self.restarted = restarted
         self.queries = 0
-
-    def publish(self, topic: str, data: bytes) -> None:
-        self.published.append((topic, data))
-
-    def subscribe(self, topics) -> None:
-        pass
-
-    def declare_alive(self, name=None) -> None:
-        pass
 
     def watch_alive(self, on_change) -> None:
         if self.restarted:
@@ -208,7 +195,7 @@ class FakeBus:
         return self.answer(payload)
 
 
-def published(bus: FakeBus, topic: str) -> list[bytes]:
+def published(bus: ResumeBus, topic: str) -> list[bytes]:
     return [d for t, d in bus.published if t == topic]
 
 
@@ -217,7 +204,7 @@ def test_resumed_service_over_a_fake_bus_publishes_only_what_is_not_recorded(rec
     rec = read_recording(recordings["fastslam1"])
     h = history_at(rec, "mapper", 4, 6)  # keyframe of scan 99, died 6 scans later
     live = [(m.topic, m.data) for m in rec.messages if m.topic in MapperNode.inputs and m.sequence >= 95]
-    bus = FakeBus(live, answer=lambda payload: encode_history(h))
+    bus = ResumeBus(live, answer=lambda payload: encode_history(h))
     node = MapperNode(config())
     assert serve_node(node, bus, resume=RecorderHistory(bus, "mapper", node.inputs, node.outputs)) == 0
     for t in MapperNode.outputs:
@@ -239,7 +226,7 @@ def test_after_a_peer_restart_gaps_are_filled_from_the_recorder_and_repeats_drop
     repeat = items[particles[40]]
     items.insert(particles[60], repeat)  # particles 40 arrived twice
     del items[particles[51]], items[particles[50]]  # and particles 50 and 51 never arrived
-    bus = FakeBus(items, answer=lambda payload: answer_history_request(payload, path), restarted="pose_filter")
+    bus = ResumeBus(items, answer=lambda payload: answer_history_request(payload, path), restarted="pose_filter")
     assert serve_node(MapperNode(config()), bus) == 0
     for t in ("map_prior", "map", "keyframe/mapper"):
         assert published(bus, t) == [m.data for m in rec.by_topic(t)], t

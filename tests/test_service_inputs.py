@@ -3,8 +3,6 @@ the service keeps running and still produces the right outputs."""
 
 from __future__ import annotations
 
-import queue
-
 import numpy as np
 import pytest
 
@@ -16,29 +14,7 @@ from swarmslam.services.offline import run_offline, sim_source
 from swarmslam.services.pose_filter.node import PoseFilterNode
 from swarmslam.services.service import serve_node
 from tests.conftest import short_config
-
-
-class FakeBus:
-    """Bus stand-in: a scripted inbox, captured publications, no network."""
-
-    def __init__(self, items: list[tuple[str, bytes]]) -> None:
-        self.run_id = "fake"
-        self.inbox: queue.Queue = queue.Queue()
-        for it in items:
-            self.inbox.put(it)
-        self.published: list[tuple[str, bytes]] = []
-
-    def publish(self, topic: str, data: bytes) -> None:
-        self.published.append((topic, data))
-
-    def subscribe(self, topics) -> None:
-        pass
-
-    def declare_alive(self, name=None) -> None:
-        pass
-
-    def watch_alive(self, on_change) -> None:
-        pass
+from tests.fakes import FakeBus
 
 
 def _inputs(cfg, topics):

@@ -19,7 +19,7 @@ from swarmslam.common.recording import read_recording
 from swarmslam.services.evaluator.step import aligned_errors, rigid_align_2d
 from swarmslam.services.importers.utias import build_run, import_utias, load_robot
 from swarmslam.services.replay_offline import recorded_config, reprocess
-from tests.conftest import SHARED
+from tests.conftest import SHARED, load_benchmark
 
 DATASET6 = SHARED / "data" / "utias" / "MRCLAM_Dataset6"
 HEADER = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n# a test file\n"
@@ -194,19 +194,8 @@ def test_rigid_alignment_recovers_a_rotated_and_shifted_estimate():
     assert aligned_errors({6: est_map[6]}, truth_map, est_path, true_path) is None  # one landmark: no rotation
 
 
-def _utias_compare():  # benchmarks/ is not a package: load the script as a module
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "utias_compare.py"
-    spec = importlib.util.spec_from_file_location("utias_compare", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_variogram_tells_white_noise_from_noise_that_persists() -> None:
-    uc = _utias_compare()
+    uc = load_benchmark("utias_compare")
     rng = np.random.default_rng(3)
     t = np.tile(np.arange(0.0, 600.0, 0.5), 2)  # two landmarks, each seen every 0.5 s for 10 minutes
     lm = np.repeat([6, 7], len(t) // 2)
