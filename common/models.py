@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 
+from swarmslam.common import fmath as fm
+
 TWO_PI = 2.0 * np.pi
 
 
@@ -40,9 +42,9 @@ def bicycle_predict(
     x, y, phi = pose[..., 0], pose[..., 1], pose[..., 2]
     vdt = v * dt
     out = np.empty(np.broadcast(x, np.asarray(vdt)).shape + (3,))
-    out[..., 0] = x + vdt * np.cos(g + phi)
-    out[..., 1] = y + vdt * np.sin(g + phi)
-    out[..., 2] = wrap(phi + vdt * np.sin(g) / wheelbase)
+    out[..., 0] = x + vdt * fm.cos(g + phi)
+    out[..., 1] = y + vdt * fm.sin(g + phi)
+    out[..., 2] = wrap(phi + vdt * fm.sin(g) / wheelbase)
     return out
 
 
@@ -51,7 +53,7 @@ def bicycle_jacobians(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of ``bicycle_predict`` w.r.t. pose (..., 3, 3) and control (..., 3, 2)."""
     phi = pose[..., 2]
-    s, c = np.sin(g + phi), np.cos(g + phi)
+    s, c = fm.sin(g + phi), fm.cos(g + phi)
     shape = phi.shape
     gv = np.zeros(shape + (3, 3))
     gv[..., 0, 0] = gv[..., 1, 1] = gv[..., 2, 2] = 1.0
@@ -62,8 +64,8 @@ def bicycle_jacobians(
     gu[..., 0, 1] = -v * dt * s
     gu[..., 1, 0] = dt * s
     gu[..., 1, 1] = v * dt * c
-    gu[..., 2, 0] = dt * np.sin(g) / wheelbase
-    gu[..., 2, 1] = v * dt * np.cos(g) / wheelbase
+    gu[..., 2, 0] = dt * fm.sin(g) / wheelbase
+    gu[..., 2, 1] = v * dt * fm.cos(g) / wheelbase
     return gv, gu
 
 
@@ -79,8 +81,8 @@ def observe(pose: np.ndarray, lm: np.ndarray) -> np.ndarray:
     dx = lm[..., 0] - pose[..., 0]
     dy = lm[..., 1] - pose[..., 1]
     out = np.empty(dx.shape + (2,))
-    out[..., 0] = np.hypot(dx, dy)
-    out[..., 1] = wrap(np.arctan2(dy, dx) - pose[..., 2])
+    out[..., 0] = fm.hypot(dx, dy)
+    out[..., 1] = wrap(fm.arctan2(dy, dx) - pose[..., 2])
     return out
 
 
@@ -92,7 +94,7 @@ def observe_jacobians(pose: np.ndarray, lm: np.ndarray) -> tuple[np.ndarray, np.
     d = np.sqrt(d2)
     zp = np.empty(dx.shape + (2,))
     zp[..., 0] = d
-    zp[..., 1] = wrap(np.arctan2(dy, dx) - pose[..., 2])
+    zp[..., 1] = wrap(fm.arctan2(dy, dx) - pose[..., 2])
     hv = np.zeros(dx.shape + (2, 3))
     hv[..., 0, 0] = -dx / d
     hv[..., 0, 1] = -dy / d
@@ -121,7 +123,7 @@ def inverse_observe(pose: np.ndarray, z: np.ndarray, r: np.ndarray) -> tuple[np.
     """
     rng, b = z[..., 0], z[..., 1]
     ang = pose[..., 2] + b
-    s, c = np.sin(ang), np.cos(ang)
+    s, c = fm.sin(ang), fm.cos(ang)
     mu = np.empty(np.broadcast(ang, rng).shape + (2,))
     mu[..., 0] = pose[..., 0] + rng * c
     mu[..., 1] = pose[..., 1] + rng * s
@@ -130,7 +132,7 @@ def inverse_observe(pose: np.ndarray, z: np.ndarray, r: np.ndarray) -> tuple[np.
     gz[..., 0, 1] = -rng * s
     gz[..., 1, 0] = s
     gz[..., 1, 1] = rng * c
-    cov = gz @ r @ np.swapaxes(gz, -1, -2)
+    cov = fm.matmul(fm.matmul(gz, r), np.swapaxes(gz, -1, -2))
     return mu, cov
 
 
@@ -150,7 +152,8 @@ def inv2(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def mahalanobis2(v: np.ndarray, s_inv: np.ndarray) -> np.ndarray:
     """vᵀ S⁻¹ v for stacks v (..., 2) and S⁻¹ (..., 2, 2)."""
-    return np.einsum("...i,...ij,...j->...", v, s_inv, v)
+    v0, v1 = v[..., 0], v[..., 1]
+    return v0 * (s_inv[..., 0, 0] * v0 + s_inv[..., 0, 1] * v1) + v1 * (s_inv[..., 1, 0] * v0 + s_inv[..., 1, 1] * v1)
 
 
 def gate_threshold(probability: float | None) -> float | None:
@@ -164,13 +167,13 @@ def gate_threshold(probability: float | None) -> float | None:
         return None
     if not 0.0 < probability < 1.0:
         raise ValueError(f"gate probability must be in (0, 1), got {probability}")
-    return float(-2.0 * np.log1p(-probability))
+    return -2.0 * math.log1p(-probability)
 
 
 def gauss_logpdf2(v: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Log-density of N(0, S) at v for stacks of 2-vectors (paper eq. 31, in log space)."""
     s_inv, det = inv2(s)
-    return -0.5 * mahalanobis2(v, s_inv) - np.log(2.0 * np.pi) - 0.5 * np.log(det)
+    return -0.5 * mahalanobis2(v, s_inv) - math.log(2.0 * math.pi) - 0.5 * fm.log(det)
 
 
 # --- unicycle model (v, omega), for wheeled robots such as the MRCLAM ones -------------------
@@ -181,8 +184,8 @@ def unicycle_predict(pose: np.ndarray, v: np.ndarray | float, w: np.ndarray | fl
     x, y, phi = pose[..., 0], pose[..., 1], pose[..., 2]
     vdt = v * dt
     out = np.empty(np.broadcast(x, np.asarray(vdt), np.asarray(w)).shape + (3,))
-    out[..., 0] = x + vdt * np.cos(phi)
-    out[..., 1] = y + vdt * np.sin(phi)
+    out[..., 0] = x + vdt * fm.cos(phi)
+    out[..., 1] = y + vdt * fm.sin(phi)
     out[..., 2] = wrap(phi + w * dt)
     return out
 
@@ -190,7 +193,7 @@ def unicycle_predict(pose: np.ndarray, v: np.ndarray | float, w: np.ndarray | fl
 def unicycle_jacobians(pose: np.ndarray, v: float, w: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of ``unicycle_predict`` w.r.t. pose (..., 3, 3) and control (..., 3, 2)."""
     phi = pose[..., 2]
-    s, c = np.sin(phi), np.cos(phi)
+    s, c = fm.sin(phi), fm.cos(phi)
     shape = phi.shape
     gv = np.zeros(shape + (3, 3))
     gv[..., 0, 0] = gv[..., 1, 1] = gv[..., 2, 2] = 1.0

@@ -383,10 +383,16 @@ class ChannelDiff:
     count_b: int
     differing: int = 0  # messages present in both files whose bytes differ
     first: MessageDifference | None = None
+    last_bits: int = 0  # of the differing messages, those that differ only in floats' last bits
 
     @property
     def identical(self) -> bool:
         return self.count_a == self.count_b and self.differing == 0
+
+    @property
+    def last_bits_only(self) -> bool:
+        """Same counts, and every differing message differs only in floats within LAST_BITS_ULPS."""
+        return self.count_a == self.count_b and self.differing == self.last_bits
 
 
 @dataclass
@@ -404,16 +410,22 @@ class DiffResult:
         return all(c.identical for c in self.channels.values())
 
     @property
+    def last_bits_only(self) -> bool:
+        """True when the recordings differ (if at all) only in floats' last bits: the kind of
+        difference another CPU's rounding makes, not a change of behaviour (docs/architecture.md)."""
+        return all(c.last_bits_only for c in self.channels.values())
+
+    @property
     def first(self) -> MessageDifference | None:
         found = [c.first for c in self.channels.values() if c.first is not None]
         return min(found, key=lambda d: d.file_position) if found else None
 
     def describe(self) -> str:
         """A table of channels and, when they differ, the first differing message."""
-        lines = [f"{'topic':16s} {'A':>8s} {'B':>8s} {'differing':>10s}"]
+        lines = [f"{'topic':16s} {'A':>8s} {'B':>8s} {'differing':>10s} {'last bits':>10s}"]
         for c in self.channels.values():
-            mark = "" if c.identical else "  <- differs"
-            lines.append(f"{c.topic:16s} {c.count_a:8d} {c.count_b:8d} {c.differing:10d}{mark}")
+            mark = "" if c.identical else "  <- last bits" if c.last_bits_only else "  <- differs"
+            lines.append(f"{c.topic:16s} {c.count_a:8d} {c.count_b:8d} {c.differing:10d} {c.last_bits:10d}{mark}")
         for label, complete, p in (("A", self.complete_a, self.path_a), ("B", self.complete_b, self.path_b)):
             if not complete:
                 lines.append(f"note: {label} ({p}) is truncated: only its salvaged part was compared")
@@ -423,7 +435,83 @@ class DiffResult:
             lines.append(f"identical: {n} messages on {len(self.channels)} channels")
         else:
             lines.append(f"first difference: {first.describe()}")
+            if self.last_bits_only:
+                lines.append(
+                    f"last bits only: every difference is a float within {LAST_BITS_ULPS} ulp, as another CPU's "
+                    "rounding makes (not a change of behaviour)"
+                )
         return "\n".join(lines)
+
+
+LAST_BITS_ULPS = 64
+"""Floats at most this many units in the last place apart (about 2^-46 relative) count as a
+last-bit difference: what a different summation order or libm makes, not a change of behaviour."""
+
+
+def _ordered(x: np.ndarray) -> np.ndarray:
+    """float64 bits as int64 ordered like the floats (adjacent floats differ by 1)."""
+    i = np.ascontiguousarray(x, dtype=np.float64).view(np.int64)
+    return np.where(i < 0, np.int64(-(2**63)) - i, i)
+
+
+def max_ulps(a: Any, b: Any) -> float | None:
+    """The largest distance in ulps between corresponding floats of two decoded values.
+
+    0 when they are equal bit for bit; None when they differ in anything but float values (types,
+    keys, lengths, integers, strings, NaN against a number).
+    """
+    if type(a) is not type(b):
+        return None
+    if isinstance(a, dict):
+        if list(a) != list(b):
+            return None
+        worst = 0.0
+        for k in a:
+            d = max_ulps(a[k], b[k])
+            if d is None:
+                return None
+            worst = max(worst, d)
+        return worst
+    if isinstance(a, list | tuple):
+        if len(a) != len(b):
+            return None
+        worst = 0.0
+        for x, y in zip(a, b, strict=True):
+            d = max_ulps(x, y)
+            if d is None:
+                return None
+            worst = max(worst, d)
+        return worst
+    if isinstance(a, np.ndarray):
+        if a.dtype != b.dtype or a.shape != b.shape:
+            return None
+        if a.dtype.kind != "f":
+            return 0.0 if np.array_equal(a, b) else None
+        return _array_ulps(a.astype(np.float64), b.astype(np.float64))
+    if isinstance(a, float):
+        return _array_ulps(np.array([a]), np.array([b]))
+    return 0.0 if a == b else None
+
+
+def _array_ulps(a: np.ndarray, b: np.ndarray) -> float | None:
+    if a.size == 0:
+        return 0.0
+    na, nb = np.isnan(a), np.isnan(b)
+    if not np.array_equal(na, nb):
+        return None
+    ia, ib = _ordered(np.where(na, 0.0, a)), _ordered(np.where(nb, 0.0, b))
+    same_sign = (ia < 0) == (ib < 0)
+    exact = np.abs(np.where(same_sign, ia - ib, 0)).astype(np.float64)  # no overflow within one sign
+    apart = np.abs(ia.astype(np.float64) - ib.astype(np.float64))  # across zero: exact when small
+    return float(np.max(np.where(same_sign, exact, apart)))
+
+
+def _last_bits(ma: RecordedMessage, mb: RecordedMessage) -> bool:
+    try:
+        d = max_ulps(codec.unpack(ma.data), codec.unpack(mb.data))
+    except codec.DecodeError:
+        return False
+    return d is not None and d <= LAST_BITS_ULPS
 
 
 def _float_bits(x: float) -> bytes:
@@ -535,6 +623,7 @@ def diff_recordings(
         for k, ((pa, ma), (_, mb)) in enumerate(zip(la, lb, strict=False)):
             if ma.data != mb.data:
                 ch.differing += 1
+                ch.last_bits += _last_bits(ma, mb)
                 if ch.first is None:
                     ch.first = _message_difference(t, k, ma, mb, pa)
         if ch.first is None and len(la) != len(lb):

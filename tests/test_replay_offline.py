@@ -330,3 +330,25 @@ def test_channel_infos_count_sequence_gaps() -> None:
     infos = channel_infos(Recording(Path("x.mcap"), {}, msgs))
     assert (infos["scan"].count, infos["scan"].gaps, infos["scan"].last_ns) == (4, 1, 40)
     assert infos["end"].gaps == 0
+
+
+def test_diff_tells_last_bit_float_differences_from_real_ones():
+    from swarmslam.common import codec
+    from swarmslam.common.recording import RecordedMessage
+    from swarmslam.services.replay_offline import LAST_BITS_ULPS, _last_bits, max_ulps
+
+    x = 0.1 + 0.2
+    near = float(np.nextafter(x, 1.0))
+    assert max_ulps({"a": x, "b": [1, 2]}, {"a": near, "b": [1, 2]}) == 1.0
+    assert max_ulps(np.array([1.0, -0.0]), np.array([1.0, 0.0])) == 0.0  # -0.0 and 0.0: equal values
+    assert max_ulps({"a": 1}, {"a": 2}) is None  # an integer differs: a real change
+    assert max_ulps({"a": x}, {"b": x}) is None
+    assert max_ulps(np.array([np.nan]), np.array([1.0])) is None
+    far = x * (1 + 1e-9)
+
+    def msg(v: float) -> RecordedMessage:
+        return RecordedMessage("metrics", 0, 0, codec.pack({"v": np.array([v, 2.0])}))
+
+    assert _last_bits(msg(x), msg(near))
+    assert not _last_bits(msg(x), msg(far))
+    assert max_ulps(x, far) > LAST_BITS_ULPS

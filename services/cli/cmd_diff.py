@@ -17,8 +17,11 @@ def register(sub: Any) -> None:
         description="Compare two MCAP recordings channel by channel, message by message, on the messages' bytes. "
         "Prints each channel's message counts in A and B and how many messages differ, then the first differing "
         "message (topic, position, sequence number, sim time) and its first differing field (for arrays the "
-        "first differing element and both values). Exit status 0 when identical, 1 on any difference. A "
-        "truncated recording is compared as far as it can be salvaged (with a warning).",
+        "first differing element and both values). Messages whose only differences are floats within a few "
+        "units in the last place (what another CPU's rounding makes) are counted apart, in the 'last bits' "
+        "column. Exit status 0 when identical, 1 on any difference (0 with --tolerate-last-bits when every "
+        "difference is of the last-bit kind). A truncated recording is compared as far as it can be salvaged "
+        "(with a warning).",
     )
     p.add_argument("a", metavar="A.mcap", help="the reference recording")
     p.add_argument("b", metavar="B.mcap", help="the recording to compare with it")
@@ -35,6 +38,11 @@ def register(sub: Any) -> None:
         action="store_true",
         help="compare every channel present in either file, inputs and status/<service> included",
     )
+    p.add_argument(
+        "--tolerate-last-bits",
+        action="store_true",
+        help="exit 0 when every difference is a float within a few ulp (replay on another CPU), 1 otherwise",
+    )
     p.set_defaults(func=run)
 
 
@@ -48,4 +56,6 @@ def run(args: argparse.Namespace) -> int:
             result = diff_recordings(args.a, args.b, args.topics)
     print(f"A: {result.path_a}\nB: {result.path_b}")
     print(result.describe())
-    return 0 if result.identical else 1
+    if result.identical or (args.tolerate_last_bits and result.last_bits_only):
+        return 0
+    return 1

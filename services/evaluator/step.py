@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from swarmslam.common import fmath as fm
 from swarmslam.common.models import wrap, wrap_scalar
 
 
@@ -21,14 +22,12 @@ def nees(est: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> float | None:
     """Normalised estimation error squared eᵀ P⁻¹ e of a 3-D pose; None where P is not positive definite."""
     e = est - truth
     e[2] = wrap(e[2])
-    try:
-        chol = np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
+    chol = fm.cholesky3(cov, strict=False)
+    diag = np.diag(chol)
+    if not np.all(diag >= 1e-9):  # not positive definite (NaN), or nearly singular
         return None
-    if np.min(np.diag(chol)) < 1e-9:
-        return None
-    y = np.linalg.solve(chol, e)
-    return float(y @ y)
+    y = fm.solve_lower3(chol, e)
+    return fm.dot(y, y)
 
 
 def map_rmse(est: dict[int, np.ndarray], truth: dict[int, np.ndarray]) -> float | None:
@@ -109,7 +108,7 @@ def rigid_align_2d(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray]
     theta = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
     c, s = math.cos(theta), math.sin(theta)
     rot = np.array([[c, -s], [s, c]])
-    return theta, md - rot @ ms
+    return theta, md - fm.matvec(rot, ms)
 
 
 def aligned_errors(
@@ -132,13 +131,13 @@ def aligned_errors(
     theta, t = rigid_align_2d(src, dst)
     c, s = math.cos(theta), math.sin(theta)
     rot = np.array([[c, -s], [s, c]])
-    dm = src @ rot.T + t - dst
-    dp = est_path[:, :2] @ rot.T + t - true_path[:, :2]
+    dm = fm.matmul(src, rot.T) + t - dst
+    dp = fm.matmul(est_path[:, :2], rot.T) + t - true_path[:, :2]
     dh = wrap(est_path[:, 2] + theta - true_path[:, 2])
     return {
         "aligned_rmse_position_m": float(np.sqrt(np.mean(np.sum(dp * dp, axis=1)))),
         "aligned_rmse_heading_deg": float(np.degrees(np.sqrt(np.mean(dh * dh)))),
         "aligned_map_rmse_m": float(np.sqrt(np.mean(np.sum(dm * dm, axis=1)))),
         "alignment_rotation_deg": float(np.degrees(theta)),
-        "alignment_shift_m": float(np.hypot(t[0], t[1])),
+        "alignment_shift_m": float(fm.hypot(t[0], t[1])),
     }

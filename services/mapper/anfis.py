@@ -32,11 +32,13 @@ see ``anfis_r``; the paper's eq. 44 writes -e, which would climb the error inste
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from swarmslam.common import fmath as fm
 from swarmslam.common import state as saved
 
 TERMS = ("L", "LM", "Z", "HM", "H")
@@ -85,14 +87,14 @@ class Anfis:
         """The network of Table 1: MF centres at 0, ±spacing, ±2 spacing on both inputs, widths
         such that neighbouring MFs cross at 0.5, singletons S1..S7 from ``singleton_values``."""
         c = spacing * np.arange(-2, 3, dtype=np.float64)
-        width = 0.5 * spacing / np.sqrt(np.log(2.0))  # exp(-(spacing/2)² / δ²) = 0.5
+        width = 0.5 * spacing / math.sqrt(math.log(2.0))  # exp(-(spacing/2)² / δ²) = 0.5
         s = singleton_values(gain)
         return cls(np.tile(c, (2, 1)), np.full((2, 5), width), s[TABLE1.reshape(-1) - 1].copy())
 
     def memberships(self, x: np.ndarray) -> np.ndarray:
         """Layer 2: μ_ij (2, 5) of inputs x (2,) (eq. 37)."""
         d = np.asarray(x, dtype=np.float64)[:, None] - self.centres
-        return np.exp(-(d * d) / (self.widths * self.widths))
+        return fm.exp(-(d * d) / (self.widths * self.widths))
 
     def forward(self, x: np.ndarray) -> float:
         """The output y of inputs x = (DOM, ΔDOM) normalised (eqs. 36-40)."""

@@ -84,6 +84,7 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common import fmath as fm
 from swarmslam.common import state as saved
 from swarmslam.common.config import FilterConfig
 from swarmslam.common.models import inv2, wrap
@@ -126,8 +127,8 @@ class InnovationWindow:
         """This scan's samples: actual (n, 2) and theoretical map part (n, 2), diagonals."""
         v = upd.innovation
         if self.cfg.r_statistic == "innovation":
-            c = np.einsum("m,mkd->kd", w, v * v)
-            h = np.einsum("m,mkd->kd", w, np.diagonal(upd.hph, axis1=-2, axis2=-1))
+            c = fm.weighted_sum(w, v * v)
+            h = fm.weighted_sum(w, np.diagonal(upd.hph, axis1=-2, axis2=-1))
             return c, h
         k = v.shape[1]
         if self.context is None:
@@ -139,9 +140,9 @@ class InnovationWindow:
                     f"context names {len(ids)} landmarks and {len(w_prior)} particles, the update has {k} and {len(w)}"
                 )
         s_inv, _ = inv2(upd.s)
-        eps = np.einsum("mkij,mkjl,mkl->mki", upd.s - upd.hph, s_inv, v)  # ε = R S⁻¹ r, posterior residual
-        eps_bar = np.einsum("m,mkd->kd", w, eps)
-        r_bar = np.einsum("m,mkd->kd", w_prior, v)
+        eps = fm.matvec(fm.matmul(upd.s - upd.hph, s_inv), v)  # ε = R S⁻¹ r, posterior residual
+        eps_bar = fm.weighted_sum(w, eps)
+        r_bar = fm.weighted_sum(w_prior, v)
         out = []
         for j, lid in enumerate(ids.tolist()):
             prev = self.last.get(lid)

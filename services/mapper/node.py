@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common import fmath as fm
 from swarmslam.common import state as saved
 from swarmslam.common.config import RunConfig
 from swarmslam.common.messages import keyframe_topic
@@ -124,7 +125,7 @@ class MapperNode:
             raise RuntimeError(f"particles {p['scan']} are for step {p['step']}, scan is at {scan['step']}")
         r = self.adapter.r.copy()
         known, new = maps.split(scan["ids"])
-        w = np.exp(p["logw"])
+        w = fm.exp(p["logw"])
         stats: dict[str, Any] = {"reobserved": int(len(known)), "new": int(len(new)), "landmarks": maps.size}
         if len(known):
             kid = scan["ids"][known]

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common import fmath as fm
 from swarmslam.common import kernels as K
 from swarmslam.common.models import inverse_observe
 from swarmslam.services.mapper.ekf import EkfUpdate, ekf_update
@@ -205,5 +206,5 @@ def gate_counts(upd: EkfUpdate, w: np.ndarray) -> dict[str, int]:
     """A gated update's counts: ``gated``, the measurements that particles holding more than half
     the weight ``w`` (M,) did not fuse, and ``gated_pairs``, the (particle, landmark) pairs not fused."""
     assert upd.fused is not None
-    gated_weight = w @ ~upd.fused  # (K,): weight of the particles that gated each measurement
+    gated_weight = fm.weighted_sum(w, ~upd.fused)  # (K,): weight of the particles that gated each measurement
     return {"gated": int(np.sum(gated_weight > 0.5)), "gated_pairs": int(np.sum(~upd.fused))}

@@ -19,10 +19,12 @@ whichever side of it rounding puts it on.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from swarmslam.common import fmath as fm
 from swarmslam.common import kernels as K
 from swarmslam.common.models import innovation, observe_jacobians
 
@@ -46,7 +48,7 @@ class ScanObservation:
 def innovations(poses: np.ndarray, obs: ScanObservation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Innovation v (..., M, K, 2), its covariance Z (eq. 18), pose Jacobian Hv and landmark Jacobian Hf."""
     zp, hv, hf = observe_jacobians(poses[..., None, :], obs.mean)
-    s = hf @ obs.cov @ np.swapaxes(hf, -1, -2) + obs.r
+    s = fm.matmul(fm.matmul(hf, obs.cov), np.swapaxes(hf, -1, -2)) + obs.r
     v = innovation(np.broadcast_to(obs.z, zp.shape).copy(), zp)
     return v, s, hv, hf
 
@@ -77,14 +79,18 @@ def scan_loglik(poses: np.ndarray, obs: ScanObservation) -> np.ndarray:
 def gauss_logpdf3(d: np.ndarray, cov: np.ndarray, jitter: float = 1e-12) -> np.ndarray:
     """Log-density of N(0, cov) at d for stacks d (..., 3), cov (..., 3, 3); heading already wrapped."""
     c = cov + jitter * np.eye(3)
-    chol = np.linalg.cholesky(c)
-    y = np.linalg.solve(chol, d[..., None])[..., 0]
-    logdet = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
-    return -0.5 * np.sum(y * y, axis=-1) - 1.5 * np.log(2.0 * np.pi) - 0.5 * logdet
+    chol = fm.cholesky3(c)
+    y = fm.solve_lower3(chol, d)
+    logdet = 2.0 * (fm.log(chol[..., 0, 0]) + fm.log(chol[..., 1, 1]) + fm.log(chol[..., 2, 2]))
+    return (
+        -0.5 * (y[..., 0] * y[..., 0] + y[..., 1] * y[..., 1] + y[..., 2] * y[..., 2])
+        - 1.5 * math.log(2.0 * math.pi)
+        - 0.5 * logdet
+    )
 
 
 def sample_gauss3(mean: np.ndarray, cov: np.ndarray, rng: np.random.Generator, jitter: float = 1e-12) -> np.ndarray:
     """One draw per particle from N(mean (M, 3), cov (M, 3, 3))."""
-    chol = np.linalg.cholesky(cov + jitter * np.eye(3))
+    chol = fm.cholesky3(cov + jitter * np.eye(3))
     e = rng.standard_normal(mean.shape)
-    return mean + (chol @ e[..., None])[..., 0]
+    return mean + fm.matvec(chol, e)

@@ -106,6 +106,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
+from swarmslam.common import fmath as fm
 from swarmslam.common.config import FilterConfig
 from swarmslam.common.models import inv2, wrap
 from swarmslam.services.pose_filter.likelihood import (
@@ -116,7 +117,7 @@ from swarmslam.services.pose_filter.likelihood import (
     scan_fitness,
     scan_loglik,
 )
-from swarmslam.services.pose_filter.samplers import SampleResult, delta_pose
+from swarmslam.services.pose_filter.sampling import SampleResult, delta_pose
 
 PRIOR_JITTER = 1e-9
 """Added to Pv (m², rad²) before it is factorised: a std of 3e-5 m, far below any real motion noise,
@@ -227,8 +228,7 @@ def run_swarm(
 
 def prior_information_factor(pv: np.ndarray) -> np.ndarray:
     """L⁻¹ (M, 3, 3) with L Lᵀ = Pv + jitter·I, so that dᵀ (Pv + jitter·I)⁻¹ d = |L⁻¹ d|²."""
-    chol = np.linalg.cholesky(pv + PRIOR_JITTER * np.eye(3))
-    return np.linalg.inv(chol)
+    return fm.inv_lower3(fm.cholesky3(pv + PRIOR_JITTER * np.eye(3)))
 
 
 def posterior_fitness(obs: ScanObservation, pred: np.ndarray, pv: np.ndarray) -> Fitness:
@@ -240,7 +240,7 @@ def posterior_fitness(obs: ScanObservation, pred: np.ndarray, pv: np.ndarray) ->
     l_inv = prior_information_factor(pv)
 
     def fitness(x: np.ndarray) -> np.ndarray:
-        y = (l_inv @ delta_pose(x, pred)[..., None])[..., 0]
+        y = fm.matvec(l_inv, delta_pose(x, pred))
         return scan_fitness(x, obs) + np.sum(y * y, axis=-1)
 
     return fitness
@@ -262,13 +262,13 @@ def linearised_posterior(
     p = pv + PRIOR_JITTER * np.eye(3)
     for k in range(obs.k):
         h = hv[:, k]  # (M, 2, 3)
-        pht = p @ np.swapaxes(h, -1, -2)  # (M, 3, 2)
-        t_inv, _ = inv2(h @ pht + s[:, k])
-        gain = pht @ t_inv
-        resid = v[:, k] - (h @ delta_pose(mode, x)[..., None])[..., 0]  # z - h(x) - H (mode - x)
-        mode = mode + (gain @ resid[..., None])[..., 0]
+        pht = fm.matmul(p, np.swapaxes(h, -1, -2))  # (M, 3, 2)
+        t_inv, _ = inv2(fm.matmul(h, pht) + s[:, k])
+        gain = fm.matmul(pht, t_inv)
+        resid = v[:, k] - fm.matvec(h, delta_pose(mode, x))  # z - h(x) - H (mode - x)
+        mode = mode + fm.matvec(gain, resid)
         mode[:, 2] = wrap(mode[:, 2])
-        p = p - gain @ np.swapaxes(pht, -1, -2)
+        p = p - fm.matmul(gain, np.swapaxes(pht, -1, -2))
         p = 0.5 * (p + np.swapaxes(p, -1, -2))
     return mode, p
 

@@ -13,12 +13,9 @@ covariance left for the next interval, and per-scan statistics for the particles
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
-
 import numpy as np
 
+from swarmslam.common import fmath as fm
 from swarmslam.common.config import FilterConfig
 from swarmslam.common.models import inv2, mahalanobis2, wrap
 from swarmslam.services.pose_filter.likelihood import (
@@ -28,24 +25,8 @@ from swarmslam.services.pose_filter.likelihood import (
     sample_gauss3,
     scan_loglik,
 )
-
-
-@dataclass
-class SampleResult:
-    poses: np.ndarray
-    dlogw: np.ndarray
-    pv: np.ndarray
-    stats: dict[str, Any] = field(default_factory=dict)
-
-
-Sampler = Callable[[np.ndarray, np.ndarray, ScanObservation, FilterConfig, np.random.Generator], SampleResult]
-
-
-def delta_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a - b with the heading difference wrapped."""
-    d = a - b
-    d[..., 2] = wrap(d[..., 2])
-    return d
+from swarmslam.services.pose_filter.pso import sample_pso
+from swarmslam.services.pose_filter.sampling import Sampler, SampleResult, delta_pose
 
 
 def sample_prior(poses, pv, obs, cfg, rng) -> SampleResult:
@@ -67,14 +48,14 @@ def gaussian_proposal(poses: np.ndarray, pv: np.ndarray, obs: ScanObservation) -
         one = ScanObservation(obs.z[k : k + 1], obs.mean[:, k : k + 1], obs.cov[:, k : k + 1], obs.r)
         v, s, hv, _ = innovations(xv, one)
         v, s, hv = v[:, 0], s[:, 0], hv[:, 0]  # (M, 2), (M, 2, 2), (M, 2, 3)
-        pht = p @ np.swapaxes(hv, -1, -2)  # (M, 3, 2)
-        t_inv, _ = inv2(hv @ pht + s)
-        gain = pht @ t_inv
+        pht = fm.matmul(p, np.swapaxes(hv, -1, -2))  # (M, 3, 2)
+        t_inv, _ = inv2(fm.matmul(hv, pht) + s)
+        gain = fm.matmul(pht, t_inv)
         if obs.gate is not None:
             gain = gain * (mahalanobis2(v, t_inv) <= obs.gate)[:, None, None]
-        xv = xv + (gain @ v[..., None])[..., 0]
+        xv = xv + fm.matvec(gain, v)
         xv[:, 2] = wrap(xv[:, 2])
-        p = p - gain @ np.swapaxes(pht, -1, -2)
+        p = p - fm.matmul(gain, np.swapaxes(pht, -1, -2))
         p = 0.5 * (p + np.swapaxes(p, -1, -2))
     return xv, p
 
@@ -88,15 +69,11 @@ def sample_fastslam2(poses, pv, obs, cfg, rng) -> SampleResult:
     return SampleResult(xs, dlogw, np.zeros_like(pv), {})
 
 
-SAMPLERS: dict[str, Sampler] = {"prior": sample_prior, "fastslam2": sample_fastslam2}
+SAMPLERS: dict[str, Sampler] = {"prior": sample_prior, "pso": sample_pso, "fastslam2": sample_fastslam2}
 
 
 def get_sampler(name: str) -> Sampler:
     """The sampler called ``name`` (prior, pso or fastslam2)."""
-    if name == "pso" and "pso" not in SAMPLERS:
-        from swarmslam.services.pose_filter.pso import sample_pso
-
-        SAMPLERS["pso"] = sample_pso
     if name not in SAMPLERS:
         raise ValueError(f"unknown sampler {name!r}: use prior, pso or fastslam2")
     return SAMPLERS[name]

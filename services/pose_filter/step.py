@@ -8,11 +8,13 @@ poses (M, 3), log-weights (M,), accumulated motion covariance (M, 3, 3).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from swarmslam.common import fmath as fm
 from swarmslam.common import kernels as K
 from swarmslam.common.config import FilterConfig, Scenario
 from swarmslam.common.models import MotionModel, gate_threshold, wrap
@@ -44,14 +46,14 @@ class PoseFilter:
         self.seed = int(seed)
         self.motion = motion
         self.q = scenario.q_filter()
-        self.q_chol = np.linalg.cholesky(self.q)
+        self.q_chol = fm.cholesky2(self.q)
         self.q_rate = scenario.q_rate()  # per unit time (unicycle odometry), else None: q per step
         self.q_rate_sqrt = None if self.q_rate is None else np.sqrt(self.q_rate)  # diagonal: its Cholesky factor
         scale = (scenario.speed_scale, scenario.turn_scale)
         self.u_scale = None if scale == (1.0, 1.0) else np.array(scale, dtype=np.float64)
         self.gate = gate_threshold(fcfg.gate_probability)
         self.poses = np.tile(np.asarray(start_pose, dtype=np.float64), (m, 1))
-        self.logw = np.full(m, -np.log(m))
+        self.logw = np.full(m, -math.log(m))
         self.pv = np.zeros((m, 3, 3))
         self.with_cov = needs_motion_covariance(fcfg)
         self.sampler = get_sampler(fcfg.sampler)
@@ -124,7 +126,7 @@ class PoseFilter:
             anc = self.resampler(W.weights(self.logw), step_rng(self.seed, POSE_RESAMPLE, self.scans))
             self.poses = self.poses[anc]
             self.pv = self.pv[anc]
-            self.logw = np.full(m, -np.log(m))
+            self.logw = np.full(m, -math.log(m))
         else:
             anc = np.arange(m, dtype=np.int64)
         self.scans += 1
@@ -141,6 +143,6 @@ class PoseFilter:
 
 def pose_estimate(poses: np.ndarray, logw: np.ndarray) -> dict[str, Any]:
     """Weighted particle mean and covariance (heading deviations wrapped about the circular mean)."""
-    w = np.exp(logw)
+    w = fm.exp(logw)
     mean, cov = K.pose_moments(poses, w)
-    return {"mean": mean, "cov": cov, "best": poses[int(np.argmax(logw))].copy(), "neff": float(1.0 / np.dot(w, w))}
+    return {"mean": mean, "cov": cov, "best": poses[int(np.argmax(logw))].copy(), "neff": float(1.0 / fm.dot(w, w))}

@@ -6,7 +6,11 @@ here weights stay in log space and are normalised with log-sum-exp (DESIGN.md §
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from swarmslam.common import fmath as fm
 
 
 def normalise(logw: np.ndarray) -> np.ndarray:
@@ -14,17 +18,17 @@ def normalise(logw: np.ndarray) -> np.ndarray:
     logw = np.where(np.isnan(logw), -np.inf, logw)
     top = np.max(logw)
     if not np.isfinite(top):
-        return np.full_like(logw, -np.log(len(logw)))
+        return np.full_like(logw, -math.log(len(logw)))
     shifted = logw - top
-    return shifted - np.log(np.sum(np.exp(shifted)))
+    return shifted - math.log(float(np.sum(fm.exp(shifted))))
 
 
 def weights(logw_normalised: np.ndarray) -> np.ndarray:
     """Normalised weights from normalised log-weights."""
-    return np.exp(logw_normalised)
+    return fm.exp(logw_normalised)
 
 
 def neff(logw_normalised: np.ndarray) -> float:
     """Effective sample size 1 / sum w² (paper eq. 23, with w normalised)."""
-    w = np.exp(logw_normalised)
+    w = fm.exp(logw_normalised)
     return float(1.0 / np.sum(w * w))

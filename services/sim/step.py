@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common import fmath as fm
 from swarmslam.common.config import Scenario
 from swarmslam.common.rng import SIM_CONTROL, SIM_SCAN, step_rng
 from swarmslam.common.world import World
@@ -66,7 +67,7 @@ def visible(pose: np.ndarray, lm: np.ndarray, max_range: float, fov_deg: float) 
     if fov_deg == 180.0:
         ok &= dx * c + dy * s > 0
     else:
-        rel = np.arctan2(dy, dx) - pose[2]
+        rel = fm.arctan2(dy, dx) - pose[2]
         rel = np.mod(rel + np.pi, 2 * np.pi) - np.pi
         ok &= np.abs(rel) < np.deg2rad(fov_deg) / 2
     return np.flatnonzero(ok)
@@ -177,7 +178,7 @@ class Simulator:
         rng = step_rng(self.seed, SIM_SCAN, st.step)
         z = np.empty((n, 2))
         z[:, 0] = np.sqrt(dx * dx + dy * dy) + rng.standard_normal(n) * self.sr[0]
-        b = np.arctan2(dy, dx) - pose[2] + rng.standard_normal(n) * self.sr[1]
+        b = fm.arctan2(dy, dx) - pose[2] + rng.standard_normal(n) * self.sr[1]
         z[:, 1] = np.mod(b + np.pi, 2 * np.pi) - np.pi
         msg = {"scan": st.scans, "step": st.step, "t": t, "ids": w.landmark_ids[idx].astype(np.int64), "z": z}
         st.scans += 1
