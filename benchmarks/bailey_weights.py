@@ -1,7 +1,7 @@
 """Filters with Bailey's linear-space weights against the same filters in log space, paired by seed.
 
 Bailey's FastSLAM code multiplies the particle weights by raw likelihoods in linear space and
-normalises them by their sum (DESIGN.md §6). When every particle's product underflows, the sum is
+normalises them by their sum. When every particle's product underflows, the sum is
 0, the weights become NaN, Neff is NaN, and the filter never resamples again. This script emulates
 that arithmetic. It swaps ``services.pose_filter.weights.normalise`` for a linear-space version in
 this process only, so every other part of the filters is the shipped code. It then runs each
@@ -25,11 +25,10 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
-from swarmslam.services.experiment import wilcoxon_p
-from swarmslam.services.offline import run_offline
+from swarmslam.common.studies.paired import Column, median_of, paired_table
+from swarmslam.common.tools.offline import run_offline
+from swarmslam.common.world import bailey_map
 from swarmslam.services.pose_filter import weights as W
-
-BAILEY_WORLD = "/work/shared/data/bailey/example_webmap.mat"
 
 
 def normalise_linear(logw: np.ndarray) -> np.ndarray:
@@ -67,22 +66,15 @@ def run_one(variant: str, seed: int, args: argparse.Namespace, linear: bool) -> 
 
 def table(results: dict[tuple[str, str], list[dict[str, Any]]], baseline: str) -> str:
     """Per arithmetic and variant: median, runs over 10 m, resamplings, and the paired test against the baseline."""
-    head = f"{'weights':<8}{'variant':<12}{'runs':>5}{'median':>8}{'q25':>7}{'q75':>7}{'>10m':>6}{'resamp':>8}{'win':>8}{'p':>8}"
-    lines = [head, "-" * len(head)]
-    for (arith, variant), rs in results.items():
-        e = np.array([r["error"] for r in rs])
-        ref = np.array([r["error"] for r in results[(arith, baseline)]])
-        q25, med, q75 = np.percentile(e, [25, 50, 75])
-        if variant == baseline:
-            win, p = "-", "-"
-        else:
-            win, p = f"{int(np.sum(e < ref))}/{len(e)}", f"{wilcoxon_p(e - ref):.3f}"
-        resamp = np.median([r["resamples"] for r in rs])
-        lines.append(
-            f"{arith:<8}{variant:<12}{len(e):>5}{med:>8.2f}{q25:>7.2f}{q75:>7.2f}{int(np.sum(e > 10)):>6}"
-            f"{resamp:>8.0f}{win:>8}{p:>8}"
-        )
-    return "\n".join(lines)
+    groups = {f"{arith} {variant}": rs for (arith, variant), rs in results.items()}
+    return paired_table(
+        groups,
+        error="error",
+        baseline=lambda name: f"{name.split()[0]} {baseline}",
+        columns=[Column("resamp", 8, ".0f", median_of("resamples"))],
+        label="weights variant",
+        label_width=20,
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -94,8 +86,9 @@ def main(argv: list[str] | None = None) -> None:
         "--variants", nargs="+", default=["fastslam1", "pso", "fastslam2"], help="variants; the first is the baseline"
     )
     ap.add_argument("--scenario", default="bailey", help="scenario preset (default bailey)")
-    ap.add_argument("--world", default=BAILEY_WORLD, help="world file (default Bailey's map)")
+    ap.add_argument("--world", help="world file (default Bailey's map in the data folder, $SWARMSLAM_DATA)")
     args = ap.parse_args(argv)
+    args.world = args.world or str(bailey_map())
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     results: dict[tuple[str, str], list[dict[str, Any]]] = {
         (a, v): [] for a in ("log", "linear") for v in args.variants

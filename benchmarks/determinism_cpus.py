@@ -32,14 +32,14 @@ SETTINGS = {
 VARIANTS = ["fastslam1", "fastslam2", "nf-pso", "covmatch"]
 SIMULATE = (
     "import sys; from pathlib import Path; "
-    "from swarmslam.services.replay_offline import load_recording, recorded_config, record_offline_run; "
+    "from swarmslam.common.tools.replay import load_recording, recorded_config, record_offline_run; "
     "record_offline_run(recorded_config(load_recording(Path(sys.argv[1]), topics=('world',))), Path(sys.argv[2]))"
 )
 
 
 def swarmslam(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "swarmslam.services.cli.main", *args], env=env, capture_output=True, text=True
+        [sys.executable, "-m", "swarmslam.common.cli.main", *args], env=env, capture_output=True, text=True
     )
 
 

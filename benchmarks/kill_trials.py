@@ -21,19 +21,17 @@ import warnings
 from datetime import datetime
 from pathlib import Path
 
-import psutil
-
 from swarmslam.common.recording import read_recording
+from swarmslam.common.runtime.processes import find_service
 
 SERVICES = ["sim", "pose_filter", "mapper", "evaluator", "recorder"]
-ARG = {"sim": "sim", "pose_filter": "pose-filter", "mapper": "mapper", "evaluator": "evaluator", "recorder": "record"}
 
 
 def trial(service: str, out: Path, rate: float, rng: random.Random) -> dict:
     cmd = [
         sys.executable,
         "-m",
-        "swarmslam.services.cli.main",
+        "swarmslam.common.cli.main",
         "run",
         "--rate",
         str(rate),
@@ -46,21 +44,12 @@ def trial(service: str, out: Path, rate: float, rng: random.Random) -> dict:
         out.name,
     ]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    target = None
-    deadline = time.monotonic() + 60
-    while target is None and time.monotonic() < deadline:
-        for c in psutil.Process(p.pid).children(recursive=True):
-            with warnings.catch_warnings():
-                try:
-                    argv = c.cmdline()
-                except psutil.NoSuchProcess:
-                    continue
-            if len(argv) > 3 and argv[3] == ARG[service]:
-                target = c
-        time.sleep(0.1)
-    if target is None:
+    try:
+        target = find_service(p.pid, service, timeout=60)
+    except TimeoutError:
         p.kill()
-        raise RuntimeError(f"{service} process not found")
+        raise
+    deadline = time.monotonic() + 60
     mcap = out / "run.mcap"
     while time.monotonic() < deadline and not (mcap.exists() and mcap.stat().st_size > 50_000):
         time.sleep(0.05)  # the run is under way once the recorder has flushed data

@@ -24,13 +24,10 @@ import json
 import time
 from typing import Any
 
-import numpy as np
-
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
-from swarmslam.services.experiment import wilcoxon_p
-from swarmslam.services.offline import run_offline
-
-BAILEY_WORLD = "/work/shared/data/bailey/example_webmap.mat"
+from swarmslam.common.studies.paired import Column, median_of, paired_table
+from swarmslam.common.tools.offline import run_offline
+from swarmslam.common.world import bailey_map
 
 
 def filter_for(name: str, args: argparse.Namespace) -> Any:
@@ -64,31 +61,12 @@ def run_one(name: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
 
 def table(results: dict[str, list[dict[str, Any]]]) -> str:
     """Median, quartiles, runs > 10 m, win rate and paired test against the first variant."""
-    names = list(results)
-    ref = np.array([r["rmse_position_m"] for r in results[names[0]]])
-    head = (
-        f"{'variant':<15}{'runs':>5}{'median':>8}{'q25':>7}{'q75':>7}{'>10m':>6}"
-        f"{'win':>8}{'p':>8}{'fired':>7}{'resamp':>7}{'wall s':>8}"
-    )
-    lines = [head, "-" * len(head)]
-    for name in names:
-        rs = results[name]
-        e = np.array([r["rmse_position_m"] for r in rs])
-        q25, med, q75 = np.percentile(e, [25, 50, 75])
-        if name == names[0]:
-            win, p = "-", "-"
-        else:
-            win = f"{int(np.sum(e < ref))}/{len(e)}"
-            d = e - ref
-            p = f"{wilcoxon_p(d):.3f}"
-        fired = np.median([r.get("pso_fired_scans", 0) for r in rs])
-        resamp = np.median([r["resamples"] for r in rs])
-        wall = np.median([r["wall_s"] for r in rs])
-        lines.append(
-            f"{name:<15}{len(e):>5}{med:>8.2f}{q25:>7.2f}{q75:>7.2f}{int(np.sum(e > 10)):>6}"
-            f"{win:>8}{p:>8}{fired:>7.0f}{resamp:>7.0f}{wall:>8.2f}"
-        )
-    return "\n".join(lines)
+    cols = [
+        Column("fired", 7, ".0f", median_of("pso_fired_scans")),
+        Column("resamp", 7, ".0f", median_of("resamples")),
+        Column("wall s", 8, ".2f", median_of("wall_s")),
+    ]
+    return paired_table(results, columns=cols)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -102,9 +80,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quantile", type=float, default=None, help="PSO stop threshold χ² quantile")
     ap.add_argument("--max-iter", type=int, default=None, help="PSO iteration cap")
     ap.add_argument("--scenario", default="bailey")
-    ap.add_argument("--world", default=BAILEY_WORLD)
+    ap.add_argument("--world", help="world file (default Bailey's map in the data folder, $SWARMSLAM_DATA)")
     ap.add_argument("--json", default=None, help="also write every run's summary to this file")
     args = ap.parse_args(argv)
+    args.world = args.world or str(bailey_map())
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     results: dict[str, list[dict[str, Any]]] = {v: [] for v in args.variants}
     for seed in seeds:

@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common.config import FilterConfig, RunConfig, load_scenario, make_filter_config
-from swarmslam.services.experiment import wilcoxon_p
-from swarmslam.services.offline import run_offline
+from swarmslam.common.studies.paired import Column, median_of, paired_table
+from swarmslam.common.tools.offline import run_offline
+from swarmslam.common.world import bailey_map
 
-BAILEY_WORLD = "/work/shared/data/bailey/example_webmap.mat"
 RULES = {"static": "fastslam1", "anfis": "anfis", "covmatch": "covmatch"}
 
 
@@ -105,29 +105,12 @@ def r_table(results: dict[str, list[dict[str, Any]]]) -> str:
 
 
 def rmse_table(results: dict[str, list[dict[str, Any]]]) -> str:
-    names = list(results)
-    ref = np.array([r["rmse_position_m"] for r in results[names[0]]])
-    head = (
-        f"{'variant':<20}{'runs':>5}{'median':>8}{'q25':>7}{'q75':>7}{'mean':>7}{'>10m':>6}"
-        f"{'win':>8}{'p':>8}{'wall s':>8}"
-    )
-    lines = [head, "-" * len(head)]
-    for name in names:
-        rs = results[name]
-        e = np.array([r["rmse_position_m"] for r in rs])
-        q25, med, q75 = np.percentile(e, [25, 50, 75])
-        if name == names[0]:
-            win, p = "-", "-"
-        else:
-            d = e - ref
-            win = f"{int(np.sum(d < 0))}/{len(e)}"
-            p = f"{wilcoxon_p(d):.3f}"
-        wall = np.median([r["wall_s"] for r in rs])
-        lines.append(
-            f"{name:<20}{len(e):>5}{med:>8.2f}{q25:>7.2f}{q75:>7.2f}{np.mean(e):>7.2f}"
-            f"{int(np.sum(e > 10)):>6}{win:>8}{p:>8}{wall:>8.2f}"
-        )
-    return "\n".join(lines)
+    """Median, quartiles, mean, runs > 10 m, win rate and paired test against the first variant."""
+    cols = [
+        Column("mean", 7, ".2f", lambda rs: float(np.mean([r["rmse_position_m"] for r in rs]))),
+        Column("wall s", 8, ".2f", median_of("wall_s")),
+    ]
+    return paired_table(results, columns=cols, label_width=20)
 
 
 def plot(results: dict[str, list[dict[str, Any]]], path: str, title: str) -> None:
@@ -167,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--particles", type=int, default=20)
     ap.add_argument("--variants", nargs="+", default=["static", "anfis", "covmatch"])
     ap.add_argument("--scenario", default="paper-wrong-r")
-    ap.add_argument("--world", default=BAILEY_WORLD)
+    ap.add_argument("--world", help="world file (default Bailey's map in the data folder, $SWARMSLAM_DATA)")
     ap.add_argument("--known-map", action="store_true", help="mapper starts from the true landmarks")
     ap.add_argument("--window", type=int, default=None, help="innovation window N (eq. 33)")
     ap.add_argument("--learning-rate", type=float, default=None, help="ANFIS learning rate η (eq. 43)")
@@ -175,6 +158,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--plot", default=None, metavar="FILE.png", help="draw R over time to this file")
     ap.add_argument("--json", default=None, help="also write every run's summary to this file")
     args = ap.parse_args(argv)
+    args.world = args.world or str(bailey_map())
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     results: dict[str, list[dict[str, Any]]] = {v: [] for v in args.variants}
     for seed in seeds:

@@ -25,33 +25,16 @@ import sys
 import time
 from pathlib import Path
 
-import psutil
-
 from swarmslam.common.config import RunConfig
-from swarmslam.services.replay_offline import diff_recordings, record_offline_run
-
-ARG = {"pose_filter": "pose-filter", "mapper": "mapper"}
-
-
-def find(p: subprocess.Popen, service: str, timeout: float = 60.0) -> psutil.Process:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for c in psutil.Process(p.pid).children(recursive=True):
-            try:
-                argv = c.cmdline()
-            except psutil.NoSuchProcess:
-                continue
-            if len(argv) > 3 and argv[3] == ARG[service]:
-                return c
-        time.sleep(0.05)
-    raise RuntimeError(f"{service} process not found")
+from swarmslam.common.runtime.processes import find_service
+from swarmslam.common.tools.replay import diff_recordings, record_offline_run
 
 
 def trial(args: argparse.Namespace, service: str, out: Path, fraction: float, full_size: int | None) -> dict:
     cmd = [
         sys.executable,
         "-m",
-        "swarmslam.services.cli.main",
+        "swarmslam.common.cli.main",
         "run",
         "--world",
         args.world,
@@ -75,7 +58,7 @@ def trial(args: argparse.Namespace, service: str, out: Path, fraction: float, fu
         "--restart-on-failure",
     ]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    target = find(p, service)
+    target = find_service(p.pid, service)
     mcap = out / "run.mcap"
     goal = fraction * (full_size or args.expected_bytes)
     deadline = time.monotonic() + 120

@@ -1,6 +1,6 @@
 """Load and soak: many consecutive full runs with zero loss, and a long run with bounded memory.
 
-Issue 10 §5. Two parts, each optional:
+Two parts, each optional:
 
 * ``--runs N``: N consecutive ``swarmslam run`` at ``--rate max`` (default 20 runs, 1,000 particles,
   Bailey's map, 2 loops, seeds 1..N); the table gives wall time, real-time factor, messages lost
@@ -27,18 +27,8 @@ from typing import Any
 
 import psutil
 
-from swarmslam.services.experiment import BAILEY_MAP, resolve_world
-
-SERVICES = ("sim", "pose-filter", "mapper", "evaluator", "record")
-
-
-def service_of(proc: psutil.Process) -> str | None:
-    """The service a launched process runs (its subcommand), or None."""
-    try:
-        argv = proc.cmdline()
-    except psutil.Error:
-        return None
-    return next((a for a in argv if a in SERVICES), None)
+from swarmslam.common.runtime.processes import service_of
+from swarmslam.common.studies.experiment import resolve_world
 
 
 def run_once(
@@ -48,7 +38,7 @@ def run_once(
     cmd = [
         sys.executable,
         "-m",
-        "swarmslam.services.cli.main",
+        "swarmslam.common.cli.main",
         "run",
         "--world",
         args.world,
@@ -140,8 +130,8 @@ def main() -> int:
     ap.add_argument("--margin", type=float, default=0.10, help="allowed memory growth after warm-up; default 0.10")
     ap.add_argument(
         "--world",
-        default=str(BAILEY_MAP),
-        help="world: Bailey's .mat, a JSON world or a shipped one (e.g. small); default Bailey's map",
+        help="world: Bailey's .mat, a JSON world or a shipped one (e.g. small); default Bailey's map in the data "
+        "folder ($SWARMSLAM_DATA)",
     )
     ap.add_argument("--out", type=Path, required=True, help="folder for the runs, soak.json and soak_memory.png")
     args = ap.parse_args()

@@ -23,7 +23,7 @@ each run, then per filter the median over robots and seeds.
 The recording's configuration is the ``utias`` scenario with the χ² gate at 0.999 (``import``'s
 defaults). Figures are the evaluator's: RMS position and heading error over the control steps with
 valid Vicon truth, map RMS error against ``Landmark_Groundtruth.dat``, the same after a rigid 2-D
-fit of the map onto the truth (applied to the path as well; DESIGN.md §8), and the measurements the
+fit of the map onto the truth (applied to the path as well; docs/results/utias.md), and the measurements the
 gate rejected. ``--calibrate`` prints the odometry and sensor statistics the ``utias`` preset was
 set from (see ``calibrate``). Example (the table in README.md)::
 
@@ -45,10 +45,11 @@ import numpy as np
 
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
 from swarmslam.common.models import wrap
-from swarmslam.services.importers.utias import DEFAULT_ODOMETRY_DELAY, MrclamRobot, import_utias, load_robot
-from swarmslam.services.replay_offline import load_recording, recorded_config, reprocess
+from swarmslam.common.tools.importers.utias import DEFAULT_ODOMETRY_DELAY, MrclamRobot, import_utias, load_robot
+from swarmslam.common.tools.replay import load_recording, recorded_config, reprocess
+from swarmslam.common.world import data_root
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "utias" / "MRCLAM_Dataset6"
+DATA = data_root(required=False) / "utias" / "MRCLAM_Dataset6"
 FILTERS = "dead-reckoning,fastslam1:100,fastslam2:100,nf-pso:5,nf-pso:20"
 COLUMNS = [
     ("rmse_position_m", "pos m"),

@@ -1,4 +1,4 @@
-"""Zenoh transport: sessions, lossless publishers, FIFO inboxes and liveliness (DESIGN.md §3).
+"""Zenoh transport: sessions, lossless publishers, FIFO inboxes and liveliness (docs/architecture.md, "Delivery policy").
 
 - Sessions: multicast scouting off; endpoints on loopback unless the user gives others.
 - Publishers: RELIABLE with CongestionControl.BLOCK (Zenoh's default DROP loses messages in

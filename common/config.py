@@ -130,7 +130,7 @@ class RunConfig:
     """One run: its id, seed, world source, scenario, filter, and how often state keyframes are taken.
 
     ``keyframe_every`` K: the pose filter and the mapper publish their whole state after every
-    K-th scan (``keyframe/<service>``, services/resume.py), so that a restarted one resumes there;
+    K-th scan (``keyframe/<service>``, common/runtime/resume.py), so that a restarted one resumes there;
     0 publishes none. Keyframes are outputs (replay recomputes them byte for byte), so K is part of
     the configuration. A configuration without the field (recorded before keyframes existed) reads
     as 0, so such recordings still reprocess to the same bytes.

@@ -104,7 +104,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     # every service -> supervisor, recorder
     "status": {"service": S, "state": S, "scan": I, "counters": D, "detail": S},
     # pose filter, mapper -> recorder, on keyframe/<service>: the node's whole state right after
-    # scan ``scan`` (services/resume.py). ``inputs``: input topic -> sequence number of the last
+    # scan ``scan`` (common/runtime/resume.py). ``inputs``: input topic -> sequence number of the last
     # message of that topic the state has consumed (topics absent are replayed whole on resume);
     # ``sent``: output topic -> messages the node had produced before this keyframe; ``state``: the
     # node's arrays and counters (its module docstring lists them; its ``restore`` checks them).

@@ -1,8 +1,9 @@
 """Motion and measurement models, vectorised over particles.
 
-Pure numpy, no I/O. Poses are arrays of shape (..., 3) holding (x, y, phi); landmarks (..., 2).
-Equation numbers refer to the paper in ``shared/paper`` (eqs. 45-46) and to Bailey's FastSLAM
-simulator, whose functions are named where they are ported.
+Pure numpy, no I/O; transcendentals and products go through ``fmath`` (docs/architecture.md,
+"Determinism"). Poses are arrays of shape (..., 3) holding (x, y, phi); landmarks (..., 2).
+Equation numbers refer to Havangi et al., "A Neuro-Fuzzy Multi Swarm FastSLAM Framework"
+(eqs. 45-46), and to Bailey's FastSLAM simulator, whose functions are named where they are ported.
 """
 
 from __future__ import annotations

@@ -3,11 +3,11 @@
 A node consumes decoded messages (``handle``) and returns the messages it produces as
 ``(topic, payload)`` pairs, without ``seq``: the transport stamps sequence numbers. Nodes
 buffer their inputs by step or scan number, so arrival order across topics never changes their
-outputs (DESIGN.md §3). The same nodes run over Zenoh (``swarmslam.common.bus``) and in one
-process offline (``swarmslam.services.offline``).
+outputs (docs/architecture.md, "Determinism"). The same nodes run over Zenoh (``swarmslam.common.bus``) and in one
+process offline (``swarmslam.common.tools.offline``).
 
 A node that can be resumed (:class:`Resumable`: the pose filter and the mapper) also outputs
-state keyframes and restores one (services/resume.py).
+state keyframes and restores one (common/runtime/resume.py).
 """
 
 from __future__ import annotations

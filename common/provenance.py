@@ -8,11 +8,12 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-PACKAGES = ("swarmslam", "numpy", "scipy", "msgpack", "mcap", "eclipse-zenoh")
+PACKAGES = ("swarmslam", "numpy", "scipy", "numba", "llvmlite", "msgpack", "mcap", "eclipse-zenoh")
 
 
 def versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
+    libc, libc_version = platform.libc_ver()
+    out = {"python": platform.python_version(), "libc": f"{libc} {libc_version}".strip() or "unknown"}
     for name in PACKAGES:
         try:
             out[name] = metadata.version(name)

@@ -1,4 +1,4 @@
-"""MCAP recordings: one channel per topic, msgpack payloads, sim time as log time (DESIGN.md §4).
+"""MCAP recordings: one channel per topic, msgpack payloads, sim time as log time (docs/architecture.md, "Recording format").
 
 ``RecordingWriter`` writes chunked zstd with a flush at least every ``flush_interval`` seconds of
 wall time, so a killed writer leaves a file that ``read_recording`` salvages up to its last
@@ -123,7 +123,7 @@ def read_recording(
     ``topics`` keeps only those channels' messages (the rest are parsed and dropped, which saves
     memory when only the inputs are needed); ``select(topic, sequence)``, if given, keeps only the
     messages it returns True for, among those (a resume needs only the messages after a keyframe,
-    services/resume.py). ``salvaged_bytes`` is where the last complete record
+    common/runtime/resume.py). ``salvaged_bytes`` is where the last complete record
     ends, ``complete`` is False when the read stopped before the footer; then a SalvageWarning
     says how many messages and bytes were kept. Raises NotMcapError (a ValueError) for a file that
     is not MCAP, including an empty one, and FileNotFoundError for a missing one.

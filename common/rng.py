@@ -1,4 +1,4 @@
-"""Per-step random generators, so one step's draws can never shift another's (DESIGN.md §3).
+"""Per-step random generators, so one step's draws can never shift another's (docs/architecture.md, "Determinism").
 
 ``step_rng(seed, stream, step)`` depends only on its three numbers: the simulator's noise depends
 on the seed alone, never on the filter variant or the particle count, and a resumed service draws

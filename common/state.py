@@ -1,4 +1,4 @@
-"""Checked reads of a node's saved state: the ``state`` map of a keyframe (services/resume.py).
+"""Checked reads of a node's saved state: the ``state`` map of a keyframe (common/runtime/resume.py).
 
 A keyframe comes from a recording or over the bus, so a node restoring one checks every field
 (presence, type, dtype, shape, finiteness) and raises :class:`StateError` naming it, instead of

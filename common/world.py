@@ -7,6 +7,7 @@ Reads Bailey's MATLAB ``.mat`` maps (variables ``lm`` and ``wp``, 2xN) and JSON 
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -14,6 +15,39 @@ from pathlib import Path
 import numpy as np
 
 SHIPPED = ("default", "small")
+
+DATA_ENV = "SWARMSLAM_DATA"
+"""The environment variable naming the data folder (holding bailey/, utias/, victoria_park/)."""
+CHECKOUT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+"""Where the data folder is looked for when the variable is unset: ``shared/data`` beside the checkout."""
+BAILEY_MAP_FILE = Path("bailey") / "example_webmap.mat"
+
+
+def data_root(required: bool = True) -> Path:
+    """The data folder: ``$SWARMSLAM_DATA``, else ``shared/data`` beside the checkout.
+
+    With ``required``, a folder that does not exist raises FileNotFoundError saying how to point
+    at it, so a moved checkout can never fall back to another world in silence.
+    """
+    env = os.environ.get(DATA_ENV)
+    root = Path(env).expanduser() if env else CHECKOUT_DATA
+    if required and not root.is_dir():
+        how = f"{DATA_ENV}={env!r} is not a folder" if env else f"no data folder at {root} and {DATA_ENV} is unset"
+        raise FileNotFoundError(f"{how}: set {DATA_ENV} to the folder that holds bailey/, utias/ and victoria_park/")
+    return root
+
+
+def data_file(relative: str | Path, what: str) -> Path:
+    """A file or folder of the data folder, or FileNotFoundError naming it and the variable."""
+    path = data_root() / relative
+    if not path.exists():
+        raise FileNotFoundError(f"{what} not found at {path}: set {DATA_ENV} to the folder that holds {relative}")
+    return path
+
+
+def bailey_map() -> Path:
+    """Bailey's example map (``bailey/example_webmap.mat`` in the data folder)."""
+    return data_file(BAILEY_MAP_FILE, "Bailey's map")
 
 
 @dataclass(frozen=True)

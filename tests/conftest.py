@@ -1,4 +1,5 @@
-"""Shared fixtures: the read-only data folder ../shared (skipped with a message where absent)."""
+"""Shared fixtures: the read-only data folder ($SWARMSLAM_DATA, else shared/data beside the checkout;
+tests that need it are skipped with a message where it is absent)."""
 
 from __future__ import annotations
 
@@ -10,16 +11,17 @@ from types import ModuleType
 import pytest
 
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
+from swarmslam.common.world import BAILEY_MAP_FILE, data_root
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-BAILEY_MAT = SHARED / "data" / "bailey" / "example_webmap.mat"
-BAILEY_PATH = SHARED / "data" / "bailey" / "true_path_example_webmap.csv"
+DATA = data_root(required=False)
+BAILEY_MAT = DATA / BAILEY_MAP_FILE
+BAILEY_PATH = DATA / "bailey" / "true_path_example_webmap.csv"
 
 
 @pytest.fixture
 def bailey_mat() -> Path:
     if not BAILEY_MAT.exists():
-        pytest.skip(f"Bailey's map not found at {BAILEY_MAT} (../shared/data is not present)")
+        pytest.skip(f"Bailey's map not found at {BAILEY_MAT} (set SWARMSLAM_DATA to the data folder)")
     return BAILEY_MAT
 
 

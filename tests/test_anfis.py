@@ -206,7 +206,7 @@ def test_unknown_statistic_is_rejected() -> None:
 
 
 def test_run_and_reprocess_warn_when_an_adapted_r_ends_at_its_floor() -> None:
-    from swarmslam.services.cli.cmd_run import r_floor_warning
+    from swarmslam.common.cli.cmd_run import r_floor_warning
 
     floor = (0.001, 0.01)  # FilterConfig's default: 1 mm, 0.01 rad = 0.573 deg
     at_floor = {"adapt_r": "anfis", "r_final_sigma": [0.0101, 0.5730]}  # nf-pso on MRCLAM robot 2

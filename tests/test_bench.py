@@ -1,4 +1,4 @@
-"""``swarmslam bench`` (issue 9): the report's structure and the consistency of its numbers.
+"""``swarmslam bench``: the report's structure and the consistency of its numbers.
 
 No timing thresholds: the numbers only have to be positive and agree with each other (real-time
 factor = driving time / wall time, per-scan time = wall time / scans). One tiny benchmark (the
@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from swarmslam.services import bench as B
-from swarmslam.services.cli import main as cli
+from swarmslam.common.cli import main as cli
+from swarmslam.common.studies import bench as B
 from swarmslam.services.sim.step import visible
 
 CASE_KEYS = {"case", "kind", "variant", "particles", "status", "note", "wall_s", "rtf", "scans", "per_scan_ms"}

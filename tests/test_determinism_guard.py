@@ -17,8 +17,8 @@ import pytest
 
 from swarmslam.common import fmath, kernels
 from swarmslam.common.config import make_filter_config
+from swarmslam.common.tools.replay import diff_recordings, load_recording, recorded_config, reprocess
 from swarmslam.services.pose_filter import pso  # noqa: F401  (scipy.stats calls numpy at import)
-from swarmslam.services.replay_offline import diff_recordings, load_recording, recorded_config, reprocess
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "recordings" / "reference" / "run.mcap"

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import yaml
 
-from swarmslam.services.cli.main import build_parser
-from swarmslam.services.cli.options import config_from_args
+from swarmslam.common.cli.main import build_parser
+from swarmslam.common.cli.options import config_from_args
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""Monte Carlo experiments and their report (issue 6): rows and traces, resuming, failed runs,
+"""Monte Carlo experiments and their report: rows and traces, resuming, failed runs,
 the paired statistics and verdicts on hand-made numbers, the rigid alignment.
 
 One tiny experiment (the shipped small world, scenario bailey with one loop, FastSLAM 1.0 and 2.0,
@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from swarmslam.services import experiment as E
-from swarmslam.services import report as R
-from swarmslam.services.cli import main as cli
+from swarmslam.common.cli import main as cli
+from swarmslam.common.studies import experiment as E
+from swarmslam.common.studies import report as R
 from swarmslam.services.evaluator.step import aligned_errors, rigid_align_2d
 
 SPECS = E.make_specs(["bailey"], ["fastslam1", "fastslam2"], [5], runs=2, seed0=1)
@@ -106,7 +106,7 @@ def test_every_option_has_help() -> None:
 
 
 def test_a_failed_run_is_recorded_not_raised(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import swarmslam.services.offline as offline
+    import swarmslam.common.tools.offline as offline
 
     def broken(*args: object, **kwargs: object) -> dict:
         raise ImportError("cannot import name 'sample_pso'")
@@ -212,3 +212,8 @@ def test_rigid_alignment_recovers_rotation_and_translation() -> None:
     assert out is not None
     assert out["aligned_rmse_position_m"] < 1e-9 and out["aligned_map_rmse_m"] < 1e-9
     assert out["alignment_rotation_deg"] == pytest.approx(23.0)
+
+
+def test_report_names_a_world_without_the_machines_path():
+    assert R.world_label("/home/someone/data/bailey/example_webmap.mat") == "example_webmap.mat"
+    assert R.world_label("small") == "small"

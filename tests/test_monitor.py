@@ -1,4 +1,4 @@
-"""The Rerun monitor (issue 7): a short recording converted to .rrd and read back with the Rerun SDK."""
+"""The Rerun monitor: a short recording converted to .rrd and read back with the Rerun SDK."""
 
 from __future__ import annotations
 
@@ -18,12 +18,12 @@ import pytest
 from rerun.chunk import RrdReader
 
 from swarmslam.common import codec, messages
+from swarmslam.common.cli.main import build_parser, main
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
 from swarmslam.common.recording import RecordingWriter, read_recording
-from swarmslam.services.cli.main import build_parser, main
+from swarmslam.common.tools.offline import run_offline
 from swarmslam.services.monitor import bridge as mb
 from swarmslam.services.monitor.node import MonitorNode, convert_recording, schema_topic
-from swarmslam.services.offline import run_offline
 
 # A loop of about 150 m (255 scans) with turns the vehicle can follow (turning radius about 7 m).
 WORLD = {
@@ -371,7 +371,7 @@ def test_live_monitor_over_zenoh(tmp_path: Path, run: dict[str, Any]) -> None:
         [
             sys.executable,
             "-m",
-            "swarmslam.services.cli.main",
+            "swarmslam.common.cli.main",
             "monitor",
             "--run",
             "livetest",

@@ -20,7 +20,7 @@ import pytest
 from swarmslam.common import codec
 from swarmslam.common.messages import OUTPUT_TOPICS
 from swarmslam.common.recording import read_recording
-from swarmslam.services.offline import run_offline
+from swarmslam.common.tools.offline import run_offline
 from tests.conftest import short_config
 
 HOSTS = {"sim": 2, "pose_filter": 3, "mapper": 4, "evaluator": 5, "recorder": 6}
@@ -66,7 +66,7 @@ def network():
 
 
 def _start(ns: str, *argv: str, log) -> subprocess.Popen:
-    cmd = ["ip", "netns", "exec", ns, sys.executable, "-m", "swarmslam.services.cli.main", *argv]
+    cmd = ["ip", "netns", "exec", ns, sys.executable, "-m", "swarmslam.common.cli.main", *argv]
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
 
 

@@ -9,13 +9,13 @@ import subprocess
 import sys
 import time
 
-import psutil
 import pytest
 
 from swarmslam.common import codec
 from swarmslam.common.messages import OUTPUT_TOPICS
 from swarmslam.common.recording import read_recording
-from swarmslam.services.offline import run_offline
+from swarmslam.common.runtime.processes import find_service
+from swarmslam.common.tools.offline import run_offline
 from tests.conftest import short_config
 from tests.waiting import wait_for_data
 
@@ -45,7 +45,7 @@ def test_known_map_localisation_is_accurate(small_world, variant):
 
 def swarmslam(*args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "swarmslam.services.cli.main", *args],
+        [sys.executable, "-m", "swarmslam.common.cli.main", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -96,14 +96,7 @@ def test_killed_mapper_stops_the_run_and_is_named(tmp_path):
     out = tmp_path / "run"
     p = swarmslam("run", "--rate", "4", "--particles", "10", "--out", str(out), "--quiet", "--run", "ktest")
     try:
-        mapper = None
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and mapper is None:
-            for c in psutil.Process(p.pid).children(recursive=True):
-                if "mapper" in c.cmdline():
-                    mapper = c
-            time.sleep(0.2)
-        assert mapper is not None, "mapper process not found"
+        mapper = find_service(p.pid, "mapper")
         wait_for_data(out, 150_000)  # mid-run, whatever the start-up took on a loaded machine
         os.kill(mapper.pid, signal.SIGKILL)
         t_kill = time.monotonic()
@@ -121,7 +114,7 @@ def test_killed_mapper_stops_the_run_and_is_named(tmp_path):
 
 @pytest.mark.zenoh
 def test_replay_on_the_bus_reproduces_every_output(small_world, tmp_path):
-    from swarmslam.services.replay_offline import diff_recordings
+    from swarmslam.common.tools.replay import diff_recordings
 
     run = tmp_path / "run"
     p = swarmslam(

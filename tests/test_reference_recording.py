@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from swarmslam.common.messages import INPUT_TOPICS
-from swarmslam.services.replay_offline import (
+from swarmslam.common.tools.replay import (
     diff_recordings,
     load_recording,
     record_offline_run,

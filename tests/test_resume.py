@@ -15,21 +15,16 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
-import psutil
 import pytest
 
 from swarmslam.common import codec, messages
 from swarmslam.common.config import RunConfig
 from swarmslam.common.recording import read_recording
-from swarmslam.common.state import StateError
-from swarmslam.services.mapper.node import MapperNode
-from swarmslam.services.pose_filter.node import PoseFilterNode
-from swarmslam.services.replay_offline import diff_recordings, record_offline_run
-from swarmslam.services.resume import (
+from swarmslam.common.runtime.processes import find_service
+from swarmslam.common.runtime.resume import (
     FileHistory,
     History,
     RecorderHistory,
@@ -40,7 +35,11 @@ from swarmslam.services.resume import (
     restore_node,
     run_resumed,
 )
-from swarmslam.services.service import serve_node
+from swarmslam.common.runtime.service_loop import serve_node
+from swarmslam.common.state import StateError
+from swarmslam.common.tools.replay import diff_recordings, record_offline_run
+from swarmslam.services.mapper.node import MapperNode
+from swarmslam.services.pose_filter.node import PoseFilterNode
 from tests.conftest import short_config
 from tests.fakes import FakeBus
 from tests.waiting import wait_for_data
@@ -246,24 +245,10 @@ def run_config() -> RunConfig:
 
 
 def start_run(out: Path, *extra: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "swarmslam.services.cli.main", "run", *RUN, "--out", str(out), "--quiet"]
+    cmd = [sys.executable, "-m", "swarmslam.common.cli.main", "run", *RUN, "--out", str(out), "--quiet"]
     return subprocess.Popen(
         [*cmd, "--run", out.name, *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
-
-
-def find_service(p: subprocess.Popen, service: str, exclude: int | None = None, timeout: float = 60) -> psutil.Process:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for c in psutil.Process(p.pid).children(recursive=True):
-            try:
-                argv = c.cmdline()
-            except psutil.NoSuchProcess:
-                continue
-            if len(argv) > 3 and argv[3] == ARG[service] and c.pid != exclude:
-                return c
-        time.sleep(0.1)
-    raise AssertionError(f"{service} process not found")
 
 
 @pytest.fixture(scope="module")
@@ -278,7 +263,7 @@ def test_killed_service_is_restarted_and_the_run_matches_byte_for_byte(reference
     out = tmp_path / f"kill-{service}"
     p = start_run(out, "--rate", "5", "--restart-on-failure")
     try:
-        target = find_service(p, service)
+        target = find_service(p.pid, service)
         wait_for_data(out, 250_000)  # mid-run: about scan 75 of 217
         os.kill(target.pid, signal.SIGKILL)
         text, _ = p.communicate(timeout=120)
@@ -304,10 +289,10 @@ def test_a_second_failure_of_the_same_service_stops_the_run(tmp_path):
     out = tmp_path / "twice"
     p = start_run(out, "--rate", "5", "--restart-on-failure")
     try:
-        first = find_service(p, "mapper")
+        first = find_service(p.pid, "mapper")
         wait_for_data(out, 150_000)
         os.kill(first.pid, signal.SIGKILL)
-        second = find_service(p, "mapper", exclude=first.pid)
+        second = find_service(p.pid, "mapper", exclude=first.pid)
         wait_for_data(out, 350_000)
         os.kill(second.pid, signal.SIGKILL)
         text, _ = p.communicate(timeout=60)

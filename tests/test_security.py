@@ -14,8 +14,8 @@ import pytest
 import zenoh
 
 from swarmslam.common.bus import Bus, make_config
-from swarmslam.services.cli.busopts import bus_extra
-from swarmslam.services.launcher import free_port
+from swarmslam.common.cli.busopts import bus_extra
+from swarmslam.common.runtime.launcher import free_port
 
 
 def test_default_endpoints_are_loopback_only():

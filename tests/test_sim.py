@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 
 from swarmslam.common.config import Scenario, make_filter_config
+from swarmslam.common.tools.offline import sim_source
 from swarmslam.common.world import load_world
-from swarmslam.services.offline import sim_source
 from swarmslam.services.sim.step import Simulator, visible
 from tests.conftest import BAILEY_PATH, short_config
 

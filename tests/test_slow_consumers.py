@@ -10,17 +10,17 @@ import subprocess
 import sys
 import time
 
-import psutil
 import pytest
 
 from swarmslam.common.recording import read_recording
+from swarmslam.common.runtime.processes import find_service
 
 
 def _start(tmp_path, *extra: str) -> subprocess.Popen:
     cmd = [
         sys.executable,
         "-m",
-        "swarmslam.services.cli.main",
+        "swarmslam.common.cli.main",
         "run",
         "--world",
         "small",
@@ -36,20 +36,6 @@ def _start(tmp_path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def _child(p: subprocess.Popen, command: str, timeout: float = 90.0) -> psutil.Process:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for c in psutil.Process(p.pid).children():
-            try:
-                argv = c.cmdline()
-            except psutil.NoSuchProcess:
-                continue
-            if len(argv) > 3 and argv[3] == command:
-                return c
-        time.sleep(0.1)
-    raise AssertionError(f"{command} not started")
-
-
 def _wait_for_data(tmp_path, timeout: float = 90.0) -> None:
     mcap = tmp_path / "run" / "run.mcap"
     deadline = time.monotonic() + timeout
@@ -61,7 +47,7 @@ def _wait_for_data(tmp_path, timeout: float = 90.0) -> None:
 @pytest.mark.zenoh
 def test_stalled_recorder_pauses_the_pipeline_and_loses_nothing(tmp_path):
     p = _start(tmp_path, "--run", "stallrec")
-    rec = _child(p, "record")
+    rec = find_service(p.pid, "recorder", timeout=90)
     _wait_for_data(tmp_path)
     os.kill(rec.pid, signal.SIGSTOP)
     time.sleep(3.0)
@@ -77,8 +63,8 @@ def test_stalled_recorder_pauses_the_pipeline_and_loses_nothing(tmp_path):
 @pytest.mark.zenoh
 def test_stalled_monitor_never_holds_back_the_filters(tmp_path):
     p = _start(tmp_path, "--run", "stallmon", "--save-rrd", str(tmp_path / "view.rrd"))
-    mon = _child(p, "monitor")
-    recorder = _child(p, "record")
+    mon = find_service(p.pid, "monitor", timeout=90)
+    recorder = find_service(p.pid, "recorder", timeout=90)
     _wait_for_data(tmp_path)
     os.kill(mon.pid, signal.SIGSTOP)
     try:

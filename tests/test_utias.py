@@ -1,7 +1,7 @@
 """The UTIAS MRCLAM importer: a synthetic dataset with every corner case, then slices of the real one;
 and the evaluator's rigid alignment.
 
-The real-data tests need ../shared/data/utias/MRCLAM_Dataset6 and are skipped where it is absent.
+The real-data tests need utias/MRCLAM_Dataset6 in the data folder and are skipped where it is absent.
 The slices are 90 s long: robot 2 first sees another robot at about 80 s.
 """
 
@@ -16,19 +16,19 @@ import pytest
 from swarmslam.common.messages import decode
 from swarmslam.common.models import wrap
 from swarmslam.common.recording import read_recording
+from swarmslam.common.tools.importers.utias import build_run, import_utias, load_robot
+from swarmslam.common.tools.replay import recorded_config, reprocess
 from swarmslam.services.evaluator.step import aligned_errors, rigid_align_2d
-from swarmslam.services.importers.utias import build_run, import_utias, load_robot
-from swarmslam.services.replay_offline import recorded_config, reprocess
-from tests.conftest import SHARED, load_benchmark
+from tests.conftest import DATA, load_benchmark
 
-DATASET6 = SHARED / "data" / "utias" / "MRCLAM_Dataset6"
+DATASET6 = DATA / "utias" / "MRCLAM_Dataset6"
 HEADER = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n# a test file\n"
 
 
 @pytest.fixture
 def dataset6() -> Path:
     if not DATASET6.is_dir():
-        pytest.skip(f"the MRCLAM dataset 6 is not at {DATASET6} (../shared/data is not present)")
+        pytest.skip(f"the MRCLAM dataset 6 is not at {DATASET6} (set SWARMSLAM_DATA to the data folder)")
     return DATASET6
 
 

@@ -118,7 +118,7 @@ def aligned_errors(
 
     SLAM fixes its frame by the first pose only; on real data a heading error in the first
     minutes, while a single landmark cluster is in view, rotates map and path together and
-    dominates the plain figures (DESIGN.md §8). The rotation and shift that best fit the mapped
+    dominates the plain figures (docs/results/utias.md). The rotation and shift that best fit the mapped
     landmarks to their true positions are applied to the path estimate (poses (n, 3) against the
     truth (n, 3)). Returns position and heading RMSE, map RMSE, and the fit's rotation (deg) and
     shift (m); None when fewer than two landmarks are mapped.

@@ -9,7 +9,7 @@ covariance S = G Σ Gᵀ + R and the map part G Σ Gᵀ, each (M, K, ...)) and t
 ``static`` keeps R fixed (classic FastSLAM); ``anfis`` and ``covmatch`` adapt it (paper §3.2).
 ``state()`` returns everything the rule carries from scan to scan (arrays and plain values) and
 ``load_state(state)`` puts it back, so a mapper resumed from a keyframe adapts exactly as the
-uninterrupted one (services/resume.py).
+uninterrupted one (common/runtime/resume.py).
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ Both rules share one interface (``adapt_r``): built from ``(r0, cfg)``, they hol
 diagonal R (range, bearing) and ``update(upd, w)`` once per scan with the EKF updates of the
 re-observed landmarks. They differ only in how R follows the mismatch DOM = S - Ĉ (eq. 34):
 ``covmatch`` sets R̂ = Ĉ - mean G Σ Gᵀ (Mohamed & Schwarz 1999); ``anfis`` adds the output of an
-ANFIS per diagonal element (eqs. 36-40), learning online (eqs. 41-44).
+ANFIS per diagonal element (eqs. 36-40), learning online (eqs. 41-44). Measurements of both, and
+of the choices below, are in docs/results/r_adaptation.md.
 
 Which innovations feed Ĉ (``FilterConfig.r_statistic``)
 --------------------------------------------------------
@@ -31,39 +32,28 @@ the R of its own update. The pooling over particles uses the weights each side w
 ε̄ = Σ w_m ε_m with the posterior weights of its scan, r̄' = Σ w'_m r'_m with the weights the
 particles carried *before* the new scan's likelihood (the prior weights: uniform after a
 resampling, else the previous posterior). Posterior weights on r̄' would let the particle
-selection absorb part of v' and bias the bearing low (measured: 0.88-0.98° for a true 1°). The
-node passes landmark ids, scan number and prior weights through ``set_context``; without it,
-column k of every call is taken as the same landmark and consecutive calls as consecutive scans
-(the single-landmark case of the tests). Theory for this statistic: S = R (the (G' - G) term is
-neglected), so ``covmatch`` is R̂ = Ĉ.
+selection absorb part of v' and bias the bearing low. The node passes landmark ids, scan number and
+prior weights through ``set_context``; without it, column k of every call is taken as the same
+landmark and consecutive calls as consecutive scans (the single-landmark case of the tests).
+Theory for this statistic: S = R (the (G' - G) term is neglected), so ``covmatch`` is R̂ = Ĉ.
 
 The neglected term is not small when the particle's pose and its map disagree by metres (after a
 divergence: the parallax of the wrong landmark position differs from the true one's by degrees per
 scan), and it is then coherent over consecutive scans, like a constant error in the predicted
 motion. ``cfg.r_pair_order`` = 2 (the default) therefore differences once more: with d and d' from
 consecutive scans, e = d' - d = v'' - 2 v' + v and e eᵀ / 6 has expectation R, while a slowly
-varying systematic d cancels. Measured on seed 8 of the paper-wrong-r benchmark (the filter diverges
-for a few hundred scans; window 200): first differences inflate R by up to 61 % (range) and 49 %
-(bearing) for a while, second differences stay within 14 %; the price is a noisier sample (lag-1
-correlation -2/3 against -1/2). Finally a bearing near ±180° makes d wrap, and gross samples remain
-when the filter is lost (½ d² up to (76°)² against (1°)²): a paired sample is dropped when an
-element exceeds ``cfg.r_gate`` times the window's robust scale, median over median(χ²₁) (a sample
-over R is χ²₁ when the pairing holds). The default 15 is the χ²₁ 99.99 % point and removes 0.2 % of
-the mean of good samples. The paper's ``innovation`` statistic is left literal: no pairing, no gate.
-
-Measured on Bailey's map (paper scenario, range 20 m, truth 0.2 m / 1°, 20 particles, static R,
-whole-run means of the samples, seed 1): ``innovation`` gives 0.68 m / 2.21° in SLAM and 0.23 m /
-1.13° with the known map; first and second differences both give 0.20 m / 0.99-1.01° in SLAM, with
-the known map, and with the filter's R at 0.5 m / 3° or at 0.05 m / 0.25°.
+varying systematic d cancels; the price is a noisier sample (lag-1 correlation -2/3 against -1/2).
+Finally a bearing near ±180° makes d wrap, and gross samples remain when the filter is lost: a
+paired sample is dropped when an element exceeds ``cfg.r_gate`` times the window's robust scale,
+median over median(χ²₁) (a sample over R is χ²₁ when the pairing holds). The default 15 is the χ²₁
+99.99 % point. The paper's ``innovation`` statistic is left literal: no pairing, no gate.
 
 Window, scaling and the ANFIS step
 ----------------------------------
 Ĉ (eq. 33) is the mean of the last N = ``cfg.window`` samples, pooled over landmarks (one sample per
 paired re-observation); S is R now plus the window's mean map part. R adapts only on scans that add
-a sample and once the window holds ``cfg.r_min_samples``. N = 500 by default: with about 750 samples
-in the 2 loops of the paper scenario, 500 against 200 (10 seeds, second differences) keeps both
-elements within 15 % on 98.6 % of the scans after the first quarter against 91.7 %, worst excursion
-17 % against 25 %; the truth is stationary, so the longer window costs no tracking.
+a sample and once the window holds ``cfg.r_min_samples``. N = 500 by default: the truth is
+stationary, so a long window costs no tracking and keeps R steadier than a short one.
 
 Per diagonal element the ANFIS sees x = (DOM, ΔDOM) / σ with σ = max(S, Ĉ): DOM/σ lies in [-1, 1]
 whichever side is larger (so one set of MFs at 0, ±0.5, ±1 serves DOM and ΔDOM; ΔDOM/σ is small once
@@ -72,10 +62,9 @@ R has settled and the Z row of Table 1 then does the work), and the output is in
 41-42) has ∂E/∂y = +e⁺ (ΔR raises S, so it raises e), and the ANFIS learns θ ← θ - η e⁺ ∂y/∂θ (eq.
 43). Learning therefore pulls y toward -DOM/σ, the one-step covariance match; the initial Table 1
 network closes ``cfg.anfis_gain`` = 0.2 of the mismatch per step, so R settles within about 10
-updates of the window reaching ``r_min_samples``. With η = 0.01 the singletons move by at most 0.04
-over a 2-loop run (0.2 with η = 0.1, 0.6 with η = 1) and the final R is the same to 1 % (5 seeds):
-the ANFIS acts as a rate-limited covariance match, and its final R equals ``covmatch``'s. R is kept
-at or above the floor ``cfg.r_floor_sigma``².
+updates of the window reaching ``r_min_samples``. With the default η = 0.01 the singletons barely
+move over a run: the ANFIS acts as a rate-limited covariance match, and its final R equals
+``covmatch``'s. R is kept at or above the floor ``cfg.r_floor_sigma``².
 """
 
 from __future__ import annotations

@@ -3,9 +3,9 @@
 Scan k: once the maps hold scan k-1's update, publish ``map_prior`` k (every particle's EKFs of
 the landmarks scan k re-observes, and the current R); when ``particles`` k arrives, update those
 EKFs from each particle's pose, add new landmarks, adapt R, reorder by the ancestors, and publish
-``map`` k (DESIGN.md §2, steps 2 and 4).
+``map`` k (docs/architecture.md, "The per-scan handshake", steps 2 and 4).
 
-Keyframes (services/resume.py): right after every K-th scan's ``map`` (``RunConfig.keyframe_every``)
+Keyframes (common/runtime/resume.py): right after every K-th scan's ``map`` (``RunConfig.keyframe_every``)
 it also publishes ``keyframe/mapper``, its whole state at that point: every particle's landmark
 means (M, N, 2) and covariances (M, N, 2, 2) with the landmark ids (N,) in slot order and the
 arrays' capacity, the R adaptation's state (``adapter.state()``: R, the innovation window and

@@ -1,6 +1,6 @@
 """The one module that imports rerun: turns the run's messages into a Rerun recording.
 
-``RerunBridge.handle(topic, msg)`` takes decoded messages of any topic (DESIGN.md §2) and logs
+``RerunBridge.handle(topic, msg)`` takes decoded messages of any topic (docs/architecture.md, "Processes and topics") and logs
 them on two timelines taken from the messages themselves, never from the wall clock: ``scan``
 (sequence: the scan index) and ``sim_time`` (duration: the simulator's time). The wall-clock
 ``log_time`` timeline that Rerun adds by default is switched off.

@@ -2,9 +2,9 @@
 
 Per control step it publishes ``pose``; at each scan, once the scan and the mapper's map prior for
 it are both in, it publishes ``particles`` (poses before resampling, log-weights, ancestors) and
-then the step's ``pose`` (DESIGN.md §2, step 3).
+then the step's ``pose`` (docs/architecture.md, "The per-scan handshake", step 3).
 
-Keyframes (services/resume.py): right after every K-th scan (``RunConfig.keyframe_every``) it also
+Keyframes (common/runtime/resume.py): right after every K-th scan (``RunConfig.keyframe_every``) it also
 publishes ``keyframe/pose_filter``, its whole state at that point: the particles' poses (M, 3),
 log-weights (M,) and accumulated motion covariance (M, 3, 3), the scans done, the next control
 step, and whether the run is finished. Nothing else carries over: the per-interval prediction

@@ -16,18 +16,15 @@ blocks, because resampling with a systematic scheme writes copies of one ancesto
 other: modulo spreads the copies over the swarms, so each swarm sees the diversity of the set. Each
 swarm stops on its own once its gbest is below the threshold (it stays frozen while the others
 continue); S = 1 is the paper's text. Under the ``paper`` rule a swarm needs two particles or more:
-one alone has its pbest and gbest where it stands and never moves (make_filter_config refuses it;
-measured with 5 swarms of 1: exactly FastSLAM 1.0's error on 30 of 30 seeds). Under ``corrected``
-5 swarms of 1 (each particle searching its own posterior) were no better than one swarm: 6.21
-against FastSLAM 1.0's 6.54 m, 17 of 30 wins, p = 0.56 (tuning seeds 101-130).
+one alone has its pbest and gbest where it stands and never moves, so make_filter_config refuses it.
 
 **Stop rule.** A swarm stops when its best fitness falls below the χ² quantile
 ``cfg.pso_threshold_quantile`` with 2K degrees of freedom (K re-observed landmarks), or after
 ``cfg.pso_max_iter`` iterations. At the true pose the fitness (eq. 27) is χ²₂ₖ-distributed, so
-a threshold at its mean 2K (DESIGN.md §7's "2n") fails for the true pose half the time and the
-swarm chases measurement noise on most scans; a high quantile fires only when even the best
-particle is implausible. The same 2K serves the posterior fitness of the ``corrected`` rule: at
-the posterior mode, 2K + 3 residuals minus 3 fitted pose parameters leave χ²₂ₖ.
+a threshold at its mean 2K fails for the true pose half the time and the swarm chases measurement
+noise on most scans; a high quantile fires only when even the best particle is implausible. The
+same 2K serves the posterior fitness of the ``corrected`` rule: at the posterior mode, 2K + 3
+residuals minus 3 fitted pose parameters leave χ²₂ₖ.
 
 **Weighting rules** (``cfg.weighting``):
 
@@ -35,62 +32,28 @@ the posterior mode, 2K + 3 residuals minus 3 fitted pose parameters leave χ²�
   each particle moves to its pbest (the best pose it visited: never worse than its prior sample,
   whereas the final swarm position may be any point of its last jump) and is weighted by the scan
   likelihood there (eqs. 30-31). The weights drop the motion prior and ignore where the swarm put
-  the particle, so they are no importance weights: tests/test_pso.py measures the bias (small where
-  the scan dominates; where the prior is as narrow as the likelihood, as it is per scan on Bailey's
-  map, the mean is 0.26 σ off and one variance 2-2.5× too wide, heavy-tailed).
+  the particle, so they are no importance weights: biased where the prior is as narrow as the
+  likelihood (tests/test_pso.py measures it).
 - ``corrected``: the swarm minimises the posterior fitness, scan Mahalanobis + motion-prior
   Mahalanobis dᵀ Pv⁻¹ d, d = wrap(x - x̂), x̂ the noise-free predicted mean, so it cannot wander
-  outside the prior (DESIGN.md §7: a likelihood-only swarm with corrected weights collapses the
-  set). The initial swarm is one draw per particle from its motion prior N(x̂, Pv), the analogue of
-  FastSLAM 1.0's predicted particles (the means alone are identical for copies of one ancestor, and
-  a swarm of identical points never moves); each particle's pbest starts at the better of its draw
-  and its mean x̂, so the swarm's result is never a worse proposal centre than the prior mean.
-  That pbest is the mean of the Gaussian proposal. Its covariance is the Laplace covariance
-  Σ = (Pv⁻¹ + Σₖ Hₖᵀ Sₖ⁻¹ Hₖ)⁻¹ at pbest plus δδᵀ, δ the Gauss-Newton step from pbest to the
-  mode of the local quadratic model: the swarm stops at a *plausible* pose (fitness below the
-  quantile), often several posterior σ short of the mode, and a proposal of width Σ around it
-  misses the mode's far side. On the likelihood-dominated test case the pooled ESS is 7 of 2000
-  with Σ alone and about 450 with Σ + δδᵀ (centring on the Gauss-Newton mode would give 1996, but
-  then the proposal no longer is the swarm's result). The particle is drawn from the proposal and
-  weighted by likelihood × motion prior / proposal, as FastSLAM 2.0 does; the swarm only chooses
-  the proposal, so the weights stay a valid importance sampler whatever the swarm does.
+  outside the prior (a likelihood-only swarm with corrected weights collapses the set: the prior
+  term gives the particles it moved far nearly zero weight). The initial swarm is one draw per
+  particle from its motion prior N(x̂, Pv), the analogue of FastSLAM 1.0's predicted particles (the
+  means alone are identical for copies of one ancestor, and a swarm of identical points never
+  moves); each particle's pbest starts at the better of its draw and its mean x̂, so the swarm's
+  result is never a worse proposal centre than the prior mean. That pbest is the mean of the
+  Gaussian proposal. Its covariance is the Laplace covariance Σ = (Pv⁻¹ + Σₖ Hₖᵀ Sₖ⁻¹ Hₖ)⁻¹ at
+  pbest plus δδᵀ, δ the Gauss-Newton step from pbest to the mode of the local quadratic model: the
+  swarm stops at a *plausible* pose (fitness below the quantile), often several posterior σ short
+  of the mode, and a proposal of width Σ around it misses the mode's far side. The particle is
+  drawn from the proposal and weighted by likelihood × motion prior / proposal, as FastSLAM 2.0
+  does; the swarm only chooses the proposal, so the weights stay a valid importance sampler
+  whatever the swarm does.
 
-**Defaults** (FilterConfig, unchanged): ``pso_threshold_quantile = 0.99``, ``pso_max_iter = 10``.
-Tuned on seeds 101-130 (not the reported ones), Bailey's map, 2 loops, 5 particles: quantile 0.9
-made the paper rule fire twice as often (238 vs 112 scans of 2172) with the same median (5.56 vs
-5.55 m) and more runs over 10 m (5 vs 1 of 20); 0.999 was worse (9.1 vs 7.1 m on 10 seeds);
-0.5, about DESIGN.md §7's 2K, fired on 38 % of the scans and was no better either (30 seeds: 6.86
-against FastSLAM 1.0's 6.54 m, 14 wins, Wilcoxon p = 0.47, 9 against 5 runs over 10 m).
-Moving each particle to its final swarm position (eq. 28 read literally) rather than its pbest
-looked promising on those seeds (5.92 against 6.54 m, 19 of 30 wins, p = 0.15; pbest: 5.63 m, 17
-wins, p = 0.43) and vanished on the held-out seeds 1-50 (6.18 against 6.39 m, 23 of 50 wins,
-p = 0.91), so pbest stays. An
-iteration cap of 3 was worse for the paper rule (8.4 vs 7.1 m, 10 seeds) and 30 no better
-(5.94 vs 5.55 m, 20 seeds) at up to three times the iterations. The corrected rule was flat
-across all of these (6.1-7.0 m). Measured with ``benchmarks/pso_compare.py`` on the reported
-seeds, paired (rmse_position_m; wall time per run on a shared, loaded 2-core machine)::
-
-    nice -n 10 python3 benchmarks/pso_compare.py --seeds 30 --particles 5 \\
-        --variants fastslam1 pso-paper pso-corrected fastslam2
-
-    variant         runs  median    q25    q75  >10m     win       p  fired resamp  wall s
-    fastslam1         30    5.48   3.81   8.51     6       -       -      0    746   11.55
-    pso-paper         30    6.17   3.61  10.66     8   12/30   0.135    106    564   14.17
-    pso-corrected     30    5.60   4.11   8.40     4   17/30   0.730    152    632   17.12
-    fastslam2         30    5.77   3.46   8.45     6   16/30   0.584      0    469   14.17
-
-    nice -n 10 python3 benchmarks/pso_compare.py --seeds 10 --particles 20 --known-map \\
-        --variants fastslam1 fastslam2 pso-paper pso-corrected
-
-    fastslam1         10    0.14   0.13   0.15     0       -       -      0    894    7.82
-    fastslam2         10    0.14   0.13   0.14     0    7/10   0.105      0    776    8.63
-    pso-paper         10    0.15   0.14   0.16     0    2/10   0.322     10    890    7.98
-    pso-corrected     10    0.13   0.13   0.15     0    6/10   0.193     10    887   12.07
-
-No PSO variant beats FastSLAM 1.0 at 5 particles beyond seed noise (Wilcoxon p >= 0.13; over
-the 50 seeds 1-30 and 111-130 the medians are 5.82 m paper, 6.04 m corrected, 5.97 m FastSLAM
-1.0, win rates 24/50 and 28/50). The swarm fires on 5-7 % of scans. With the known map every
-filter stays under 0.18 m in every run.
+**Defaults** (FilterConfig): ``pso_threshold_quantile = 0.99``, ``pso_max_iter = 10``, pbest (not
+the final swarm position) as the particle's new pose, one swarm. They were tuned on seeds 101-130,
+not the reported ones; the tuning, the comparison with FastSLAM 1.0 and 2.0 and the known-map check
+are in docs/results/pso.md.
 
 Fully vectorised over particles; the only Python loops are over swarm iterations and, in
 :func:`linearised_posterior`, over the K landmarks of a scan.

@@ -1,7 +1,7 @@
 """Pose filter math: prediction, sampling at scans, weighting and resampling. No I/O.
 
 The pose filter owns the particles' poses and log-weights; the landmark EKFs live in the
-mapper and reach it as a map prior each scan (DESIGN.md §2). Arrays are a struct of arrays:
+mapper and reach it as a map prior each scan (docs/architecture.md, "The per-scan handshake"). Arrays are a struct of arrays:
 poses (M, 3), log-weights (M,), accumulated motion covariance (M, 3, 3).
 """
 

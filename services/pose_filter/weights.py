@@ -1,7 +1,7 @@
 """Log-weights as a value: normalisation and effective sample size without underflow.
 
 Bailey's code multiplies raw likelihoods and underflows to zero at the first loop closure;
-here weights stay in log space and are normalised with log-sum-exp (DESIGN.md §6).
+here weights stay in log space and are normalised with log-sum-exp.
 """
 
 from __future__ import annotations

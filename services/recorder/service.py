@@ -1,4 +1,4 @@
-"""Recorder service: every topic of the run into one MCAP file (DESIGN.md §4).
+"""Recorder service: every topic of the run into one MCAP file (docs/architecture.md, "Recording format").
 
 One wildcard subscriber keeps the publishers' order; each sample is validated (a malformed one is
 counted and logged, not recorded), sequence-checked, and written with log_time = sim time.
@@ -6,7 +6,7 @@ The recorder ends when every expected service has reported done (or on SIGINT/SI
 always finishes the file so it is complete; a killed recorder leaves chunks flushed at least
 every 100 ms, which ``read_recording`` salvages.
 
-It also answers history queries (``recorder/history``, services/resume.py) for a pose filter or
+It also answers history queries (``recorder/history``, common/runtime/resume.py) for a pose filter or
 mapper resuming from its last keyframe: from its own loop, after writing out every message already
 in its inbox, it flushes the file and replies with what ``resume.read_history`` finds in it.
 A service that reports ``failed`` and then comes back (restarted) counts as unfinished again.
@@ -22,8 +22,8 @@ from typing import Any
 
 from swarmslam.common.bus import Bus
 from swarmslam.common.recording import RecordingWriter
-from swarmslam.services.resume import HISTORY_KEY, answer_history_request
-from swarmslam.services.service import Service
+from swarmslam.common.runtime.resume import HISTORY_KEY, answer_history_request
+from swarmslam.common.runtime.service_loop import Service
 
 log = logging.getLogger("swarmslam.recorder")
 

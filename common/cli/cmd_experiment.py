@@ -1,0 +1,151 @@
+"""``swarmslam experiment``: Monte Carlo runs of several variants and scenarios, offline, in parallel.
+
+The library function is ``services.experiment.run_experiment``; this module turns the options
+(or a named preset with options on top) into run specs and prints what happened.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from swarmslam.common.cli.options import warnings_to_stderr
+from swarmslam.common.config import VARIANTS
+from swarmslam.common.studies.experiment import (
+    DEFAULT_WORKERS,
+    DIVERGENCE_BOUND_M,
+    EXPERIMENT_FILE,
+    PRESETS,
+    RESULTS_CSV,
+    RESULTS_PARQUET,
+    RUNS_DIR,
+    TRACES_DIR,
+    make_specs,
+    run_experiment,
+)
+
+
+def name_list(text: str) -> list[str]:
+    """A comma-separated list of names."""
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError("give at least one name")
+    return items
+
+
+def int_list(text: str) -> list[int]:
+    """A comma-separated list of positive integers."""
+    try:
+        items = [int(t) for t in name_list(text)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, not {text!r}") from None
+    if any(m < 1 for m in items):
+        raise argparse.ArgumentTypeError("the numbers must be positive")
+    return items
+
+
+def register(sub: Any) -> None:
+    presets = "; ".join(f"{p.name}: {p.description} ({p.runs} runs)" for p in PRESETS.values())
+    p = sub.add_parser(
+        "experiment",
+        help="Monte Carlo runs of several variants, scenarios and particle counts, offline and in parallel",
+        description="Run every combination of --scenario, --variants, --particles (and --weighting) over seeds "
+        "SEED0 .. SEED0 + RUNS - 1, each through the services' own step functions in one process (no bus), in "
+        f"--workers parallel processes, with a progress bar and an ETA. Each finished run is stored in "
+        f"DIR/{RUNS_DIR}/<key>.json (configuration, metrics, wall time, or the error of a failed run) and "
+        f"DIR/{TRACES_DIR}/<key>.npz (per-scan errors, 2-sigma bounds, NEES, R, paths, final map); a rerun skips "
+        f"the stored runs (failed ones are retried), so an interrupted experiment resumes. Afterwards "
+        f"DIR/{RESULTS_PARQUET} and DIR/{RESULTS_CSV} hold one row per stored run (with the source revision that "
+        f"made it), and DIR/{EXPERIMENT_FILE} the settings and wall time of each invocation (one that was "
+        "interrupted stays listed as unfinished). The simulator's noise depends on the seed alone, so runs "
+        "with the same seed are paired. Exits 1 when a run failed (its error is stored, and the next invocation "
+        "retries it). Render the figures and verdicts with 'swarmslam report DIR'. "
+        f"Presets: {presets}.",
+    )
+    p.add_argument(
+        "--preset", choices=sorted(PRESETS), help="a named suite; the list options below replace its own lists"
+    )
+    p.add_argument(
+        "--scenario",
+        type=name_list,
+        metavar="LIST",
+        help="comma-separated scenario presets or preset .json files (see 'swarmslam scenarios'); default paper",
+    )
+    p.add_argument(
+        "--variants",
+        type=name_list,
+        metavar="LIST",
+        help=f"comma-separated filter variants out of {', '.join(VARIANTS)}; default fastslam1,fastslam2,nf-pso",
+    )
+    p.add_argument("--particles", type=int_list, metavar="LIST", help="comma-separated particle counts; default 5,20")
+    p.add_argument(
+        "--weighting",
+        type=name_list,
+        metavar="paper|corrected",
+        help="PSO weighting rule(s), comma-separated: the paper's likelihood weights or the importance-corrected "
+        "ones; applies to the PSO variants only (the others run once); default paper",
+    )
+    p.add_argument("--runs", type=int, metavar="N", help="seeds per configuration; default the preset's, else 10")
+    p.add_argument("--seed0", type=int, default=1, metavar="S", help="first seed (default 1)")
+    p.add_argument(
+        "--world",
+        metavar="FILE",
+        help="world: Bailey's .mat, a JSON world or a shipped one (default, small); default Bailey's map, "
+        "bailey/example_webmap.mat in the data folder ($SWARMSLAM_DATA, else shared/data beside the checkout)",
+    )
+    p.add_argument("--loops", type=int, metavar="L", help="laps of the waypoint loop instead of the scenarios' own")
+    p.add_argument("--out", metavar="DIR", required=True, help="output folder (created; reused to resume)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=DEFAULT_WORKERS,
+        metavar="W",
+        help=f"worker processes (default {DEFAULT_WORKERS}; 0: run in this process); BLAS threads are set to 1",
+    )
+    p.add_argument(
+        "--divergence-bound",
+        type=float,
+        default=DIVERGENCE_BOUND_M,
+        metavar="M",
+        help=f"a run diverged when its final position error exceeds M metres (default {DIVERGENCE_BOUND_M:g})",
+    )
+    p.add_argument("--no-retry", action="store_true", help="keep stored failed runs instead of running them again")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    preset = PRESETS[args.preset] if args.preset else None
+    scenarios = args.scenario or (list(preset.scenarios) if preset else ["paper"])
+    variants = args.variants or (list(preset.variants) if preset else ["fastslam1", "fastslam2", "nf-pso"])
+    particles = args.particles or (list(preset.particles) if preset else [5, 20])
+    runs = args.runs if args.runs is not None else (preset.runs if preset else 10)
+    loops = args.loops if args.loops is not None else (preset.loops if preset else None)
+    specs = make_specs(scenarios, variants, particles, runs, args.seed0, args.weighting or ["paper"])
+    print(
+        f"swarmslam experiment: {len(specs)} runs ({', '.join(scenarios)} x {', '.join(variants)} x "
+        f"{', '.join(map(str, particles))} particles x {runs} seeds from {args.seed0}) into {args.out}"
+    )
+    with warnings_to_stderr("experiment"):
+        res = run_experiment(
+            specs,
+            args.out,
+            world=args.world,
+            loops=loops,
+            workers=args.workers,
+            progress=not args.quiet,
+            divergence_bound_m=args.divergence_bound,
+            retry_failed=not args.no_retry,
+            label=args.preset or "",
+        )
+    print(f"  world        {res.world}")
+    if res.world_note:
+        print(f"  note         {res.world_note}")
+    print(f"  ran          {res.ran} ({res.failed} failed) in {res.wall_s:.1f} s; skipped {res.skipped} stored")
+    for key, err in res.failures[:10]:
+        print(f"  FAILED       {key}: {err}")
+    if len(res.failures) > 10:
+        print(f"  ...          {len(res.failures) - 10} more failures in {res.results_csv}")
+    print(f"  results      {res.results_parquet or '(pyarrow missing: no parquet)'}, {res.results_csv}")
+    print(f"  report       swarmslam report {args.out}")
+    return 1 if res.failed else 0

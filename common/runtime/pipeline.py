@@ -1,0 +1,101 @@
+"""Running a whole pipeline as a library call: ``run_pipeline(cfg, out) -> PipelineResult``.
+
+``swarmslam run`` and ``swarmslam replay`` (through the CLI, which only parses and prints) and
+the bench call it. It starts the lossless consumers, optionally the Rerun monitor (best effort),
+then the source; supervises them (services/…/node.py through the bus loop, runtime/launcher.py);
+and writes ``summary.json`` beside the recording.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from swarmslam.common import topology
+from swarmslam.common.config import RunConfig
+from swarmslam.common.runtime.launcher import Launcher, finish_summary, scan_progress
+
+RECORDING_NAME = "run.mcap"
+SUMMARY_NAME = "summary.json"
+
+
+@dataclass
+class PipelineResult:
+    """What a run came to: exit code (0: every service finished, nothing lost), the summary
+    (evaluator figures plus accounting), the recording's path and, on failure, why."""
+
+    code: int
+    summary: dict[str, Any] = field(default_factory=dict)
+    recording: Path | None = None
+    reason: str = ""
+
+    @property
+    def lost(self) -> int:
+        return int(self.summary.get("messages_lost") or 0)
+
+    @property
+    def ok(self) -> bool:
+        return self.code == 0 and self.lost == 0
+
+
+def simulator_source(rate: float) -> list[str]:
+    """The command line of the simulator as a run's source; ``rate`` 0 is as fast as possible."""
+    return ["sim", "--rate", "max" if rate <= 0 else str(rate)]
+
+
+def run_pipeline(
+    cfg: RunConfig,
+    out: str | Path,
+    *,
+    source: list[str] | None = None,
+    rate: float = 0.0,
+    viewer: bool = False,
+    save_rrd: str | None = None,
+    timeout: float | None = None,
+    restart_on_failure: bool = False,
+    progress: bool = True,
+    attach: Callable[[Launcher], Callable[[], None]] | None = None,
+) -> PipelineResult:
+    """Run ``cfg`` as separate processes over Zenoh on loopback and write ``out/summary.json``.
+
+    ``source``: the source's command line (default the simulator at ``rate``: 0 as fast as the
+    consumers allow, else a multiple of real time). ``viewer``/``save_rrd`` start the Rerun monitor
+    too. ``restart_on_failure`` restarts a failed pose filter or mapper once each (``--resume``).
+    ``attach(launcher)`` is called before any service starts and returns a function called once
+    they have stopped, before the launcher closes (the bench measures latency and memory so).
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    source = list(source) if source is not None else simulator_source(rate)
+    restart = topology.RESTARTABLE if restart_on_failure else ()
+    launcher = Launcher(cfg, out, restart=restart)
+    recording = out / RECORDING_NAME
+    detach = attach(launcher) if attach is not None else None
+    bar = tqdm(desc="scans", unit="scan", dynamic_ncols=True, disable=not progress, leave=progress)
+    try:
+        t0 = time.monotonic()
+        launcher.start_consumers(recording)
+        expect = list(topology.PIPELINE)
+        if viewer or save_rrd:
+            mon = ["monitor"] + (["--viewer"] if viewer else []) + (["--save", save_rrd] if save_rrd else [])
+            launcher.start("monitor", mon, best_effort=True)
+            expect.append("monitor")  # the source waits for it, so the view starts at the first message
+        if restart:  # the source waits for a lost pose filter or mapper to come back
+            source = [*source, "--allow-restart", ",".join(restart)]
+        launcher.start("sim", [*source, "--expect", ",".join(expect)])
+        res = launcher.supervise(scan_progress(bar), timeout=timeout)
+        wall = time.monotonic() - t0
+    finally:
+        bar.close()
+        if detach is not None:
+            detach()
+        launcher.close()
+    res.recording = recording
+    summary = finish_summary(res, launcher, wall)
+    (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=1, sort_keys=True))
+    return PipelineResult(res.code, summary, recording, res.reason)

@@ -1,0 +1,1 @@
+"""Studies over many runs: Monte Carlo experiments, their report, and the benchmark."""

@@ -1,0 +1,1 @@
+"""Offline tools: the in-process engine, reprocess/diff/info of recordings, and the dataset importers."""

@@ -1,0 +1,85 @@
+"""The pipeline's topology in one place: services, topics, who publishes and who consumes each,
+the delivery policy and the flow control (docs/architecture.md, "Processes and topics").
+
+The launcher, ``swarmslam run``, the bench, the message accounting and the bus loop read it;
+``tests/test_topology.py`` checks every node's ``inputs`` and ``outputs`` against it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+SOURCE = "sim"
+"""The role that publishes a run's input streams: the simulator, or ``replay`` of a recording."""
+
+PIPELINE = ("pose_filter", "mapper", "evaluator", "recorder")
+"""The lossless consumers ``swarmslam run`` starts before the source, in start order after the recorder."""
+
+RESTARTABLE = ("pose_filter", "mapper")
+"""The services that can resume from a state keyframe after a failure."""
+
+BEST_EFFORT = ("monitor",)
+"""Consumers that may fall behind, fail or be absent without affecting the run."""
+
+LOSSLESS = "lossless"
+BEST_EFFORT_DELIVERY = "best-effort"
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One topic: its publisher, its lossless consumers (the recorder records every topic too)
+    and its delivery policy."""
+
+    name: str
+    publisher: str
+    consumers: tuple[str, ...]
+    delivery: str = LOSSLESS
+
+
+TOPICS: dict[str, Topic] = {
+    t.name: t
+    for t in (
+        Topic("world", SOURCE, ("pose_filter", "mapper", "evaluator")),
+        Topic("control", SOURCE, ("pose_filter",)),
+        Topic("truth", SOURCE, ("evaluator",)),
+        Topic("scan", SOURCE, ("pose_filter", "mapper")),
+        Topic("end", SOURCE, ("mapper", "evaluator")),
+        Topic("map_prior", "mapper", ("pose_filter",)),
+        Topic("particles", "pose_filter", ("mapper", "evaluator")),
+        Topic("pose", "pose_filter", ("evaluator",)),
+        Topic("map", "mapper", ("evaluator",)),
+        Topic("metrics", "evaluator", ()),
+        Topic("summary", "evaluator", ()),
+        Topic("keyframe/pose_filter", "pose_filter", ()),
+        Topic("keyframe/mapper", "mapper", ()),
+    )
+}
+
+FLOW_CONTROL = ("metrics", "map")
+"""The source runs at most a window of scans ahead of the first of these topics whose publisher
+it expects: the evaluator's metrics, else the mapper's map (``serve_source``)."""
+
+
+def publisher(topic: str) -> str:
+    """The service that publishes ``topic``."""
+    return TOPICS[topic].publisher
+
+
+def inputs_of(service: str) -> tuple[str, ...]:
+    """The topics ``service`` consumes losslessly, in the order of ``TOPICS``."""
+    if service == "recorder":
+        return tuple(TOPICS)
+    return tuple(name for name, t in TOPICS.items() if service in t.consumers)
+
+
+def outputs_of(service: str) -> tuple[str, ...]:
+    """The topics ``service`` publishes, in the order of ``TOPICS``."""
+    return tuple(name for name, t in TOPICS.items() if t.publisher == service)
+
+
+def flow_topic(expected: tuple[str, ...] | list[str]) -> str | None:
+    """The topic the source paces itself on, given the services it expects (None: no pacing)."""
+    for topic in FLOW_CONTROL:
+        if publisher(topic) in expected:
+            return topic
+    return None
