@@ -52,6 +52,10 @@ class Scenario:
     # Calibration of the commanded controls: the filter predicts with (speed_scale · u0, turn_scale · u1).
     speed_scale: float = 1.0
     turn_scale: float = 1.0
+    # Detections (simulator): each landmark in view is detected with this probability, and each scan
+    # adds Poisson(clutter_rate) false detections, uniform over the sensor's field, with id -1.
+    detection_probability: float = 1.0
+    clutter_rate: float = 0.0
 
     def q_true(self) -> np.ndarray:
         """Control noise covariance of the simulator (V, steer)."""
@@ -110,6 +114,17 @@ class FilterConfig:
     resample_fraction: float = 0.75
     known_map: bool = False
     gate_probability: float | None = None
+    # Data association (common/association.py): "known" uses the scan's landmark ids, "ml" lets each
+    # particle decide by maximum likelihood with mutual exclusion, ignoring the ids.
+    association: str = "known"
+    association_probability: float = 0.999  # p0: the N(0, R) density at this χ²₂ quantile
+    new_landmark_probability: float = 0.999999  # new only beyond this χ²₂ quantile of every landmark
+    association_pose_spread: bool = True  # associate with the particle set's pose covariance in S
+    evidence_hit: float = 1.0  # a landmark's existence evidence: + when associated (starts at one hit)
+    evidence_miss: float = 0.5  # - when in the sensor's field and not associated; removed at <= 0
+    evidence_view_margin_m: float = 1.0  # a miss counts only this far inside the field's edges
+    evidence_confirm: float = 2.0  # the final map holds the landmarks with at least this evidence
+    prior_margin_m: float = 3.0  # the map prior holds landmarks within max range + this of each pose
 
 
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -208,6 +223,10 @@ def make_filter_config(variant: str = "fastslam1", **overrides: Any) -> FilterCo
         raise ValueError(f"unknown sampler {fc.sampler!r}: use prior, pso or fastslam2")
     if fc.weighting not in ("paper", "corrected"):
         raise ValueError(f"unknown weighting {fc.weighting!r}: use paper or corrected")
+    if fc.association not in ("known", "ml"):
+        raise ValueError(f"unknown association {fc.association!r}: use known or ml")
+    if fc.association == "ml" and (fc.known_map or fc.evidence_hit <= 0 or fc.evidence_miss < 0):
+        raise ValueError("association ml needs evidence_hit > 0, evidence_miss >= 0 and no known map")
     if fc.adapt_r not in ("static", "anfis", "covmatch"):
         raise ValueError(f"unknown adapt_r {fc.adapt_r!r}: use static, anfis or covmatch")
     if fc.particles < 1 or fc.swarms < 1 or fc.swarms > fc.particles:

@@ -328,3 +328,199 @@ def warm_up() -> None:
     scan_terms(poses, z, lm, cov, eye2, np.inf)
     ekf_update(lm, cov, poses, z, eye2, False, np.inf)
     mixture_moments(lm, cov, w)
+
+
+# --- unknown data association (docs/architecture.md, "Unknown data association") ----------------
+
+
+@njit(cache=True)
+def associate(
+    poses: np.ndarray,
+    z: np.ndarray,
+    mean: np.ndarray,
+    cov: np.ndarray,
+    valid: np.ndarray,
+    r: np.ndarray,
+    pv: np.ndarray,
+    assoc_d2: float,
+    new_d2: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum-likelihood association with mutual exclusion, per particle.
+
+    For particle i at ``poses[i]``, observation j (``z`` (n, 2)) and prior landmark c (``mean``
+    (M, K, 2), ``cov`` (M, K, 2, 2), ``valid`` (M, K)), the log-likelihood is that of N(v; 0, S),
+    S = Hf Σ Hfᵀ + R + Hv Pv Hvᵀ (``pv`` (M, 3, 3), zeros for samplers without motion covariance).
+    Pairs whose squared Mahalanobis distance is at most ``assoc_d2`` are candidates (the
+    likelihood's p0, expressed as a gate: it stays meaningful when S holds pose uncertainty);
+    they are taken greedily by descending log-likelihood (ties: lower j, then lower c), each
+    observation and landmark at most once.
+    Returns ``col`` (M, n): the landmark's column; -1 (a new landmark) where the observation has
+    no candidate and its squared Mahalanobis distance to every landmark exceeds ``new_d2``; -2
+    (rejected) where it has no candidate but is within ``new_d2`` of one (ambiguous: neither
+    evidence for that landmark nor a new one), or all its candidates were taken by better pairs;
+    and the chosen pair's log-likelihood (M, n), -inf where none.
+    """
+    m, k, n = mean.shape[0], mean.shape[1], z.shape[0]
+    col = np.full((m, n), -1, dtype=np.int64)
+    best = np.full((m, n), -np.inf)
+    ll = np.empty((n, k))
+    for i in range(m):
+        pose = poses[i]
+        p = pv[i]
+        any_cand = np.zeros(n, dtype=np.bool_)
+        near = np.zeros(n, dtype=np.bool_)
+        for j in range(n):
+            for c in range(k):
+                if not valid[i, c]:
+                    ll[j, c] = -np.inf
+                    continue
+                t = _innovation(pose, z[j], mean[i, c], cov[i, c], r)
+                s00, s01, s10, s11 = t[10], t[11], t[12], t[13]
+                # pose part Hv Pv Hvᵀ, Hv = [[-dx/d, -dy/d, 0], [dy/d², -dx/d², -1]] = [[-h00, -h01, 0], [-h10, -h11, -1]]
+                a0 = -t[2]
+                a1 = -t[3]
+                b0 = -t[4]
+                b1 = -t[5]
+                q0 = a0 * p[0, 0] + a1 * p[1, 0]
+                q1 = a0 * p[0, 1] + a1 * p[1, 1]
+                q2 = a0 * p[0, 2] + a1 * p[1, 2]
+                w0 = b0 * p[0, 0] + b1 * p[1, 0] - p[2, 0]
+                w1 = b0 * p[0, 1] + b1 * p[1, 1] - p[2, 1]
+                w2 = b0 * p[0, 2] + b1 * p[1, 2] - p[2, 2]
+                s00 += q0 * a0 + q1 * a1
+                s01 += q0 * b0 + q1 * b1 - q2
+                s10 += w0 * a0 + w1 * a1
+                s11 += w0 * b0 + w1 * b1 - w2
+                d2, det, _, _, _, _ = _mahalanobis(t[0], t[1], s00, s01, s10, s11)
+                if not det > 0.0:
+                    ll[j, c] = -np.inf
+                    continue
+                if d2 <= new_d2:
+                    near[j] = True
+                v = -0.5 * d2 - LOG_2PI - 0.5 * math.log(det)
+                if d2 <= assoc_d2:
+                    ll[j, c] = v
+                    any_cand[j] = True
+                else:
+                    ll[j, c] = -np.inf
+        taken_obs = np.zeros(n, dtype=np.bool_)
+        taken_lm = np.zeros(k, dtype=np.bool_)
+        while True:
+            top = -np.inf
+            bj, bc = -1, -1
+            for j in range(n):
+                if taken_obs[j]:
+                    continue
+                for c in range(k):
+                    if taken_lm[c]:
+                        continue
+                    v = ll[j, c]
+                    if v > top:
+                        top, bj, bc = v, j, c
+            if bj < 0:
+                break
+            col[i, bj] = bc
+            best[i, bj] = top
+            taken_obs[bj] = True
+            taken_lm[bc] = True
+        for j in range(n):
+            if col[i, j] < 0 and (any_cand[j] or near[j]):
+                col[i, j] = -2
+    return col, best
+
+
+@njit(cache=True)
+def scan_terms_associated(
+    poses: np.ndarray,
+    z: np.ndarray,
+    mean: np.ndarray,
+    cov: np.ndarray,
+    used: np.ndarray,
+    r: np.ndarray,
+    gate: float,
+    logp0: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``scan_terms`` with each particle's own association: observation q of particle j counts
+    against ``mean[j, q]`` where ``used[j, q]``; elsewhere (a new landmark, or rejected) it adds
+    ``logp0`` to the log-likelihood and nothing to the fitness."""
+    n, m, k = poses.shape[0], mean.shape[0], z.shape[0]
+    fit = np.zeros(n)
+    ll = np.zeros(n)
+    for i in range(n):
+        j = i % m
+        for q in range(k):
+            if not used[j, q]:
+                ll[i] += logp0
+                continue
+            t = _innovation(poses[i], z[q], mean[j, q], cov[j, q], r)
+            d2, det, _, _, _, _ = _mahalanobis(t[0], t[1], t[10], t[11], t[12], t[13])
+            if d2 > gate:
+                d2 = gate
+            fit[i] += d2
+            ll[i] += -0.5 * d2 - LOG_2PI - 0.5 * math.log(det)
+    return fit, ll
+
+
+@njit(cache=True)
+def near_columns(means: np.ndarray, labels: np.ndarray, poses: np.ndarray, radius: float) -> np.ndarray:
+    """Per particle, the columns of its landmarks (``labels`` >= 0) within ``radius`` of its pose,
+    in column order, padded with -1 to the largest count: (M, K)."""
+    m, c = labels.shape[0], labels.shape[1]
+    r2 = radius * radius
+    counts = np.zeros(m, dtype=np.int64)
+    for i in range(m):
+        for s in range(c):
+            if labels[i, s] >= 0:
+                dx = means[i, s, 0] - poses[i, 0]
+                dy = means[i, s, 1] - poses[i, 1]
+                if dx * dx + dy * dy <= r2:
+                    counts[i] += 1
+    k = 0
+    for i in range(m):
+        if counts[i] > k:
+            k = counts[i]
+    out = np.full((m, k), -1, dtype=np.int64)
+    for i in range(m):
+        q = 0
+        for s in range(c):
+            if labels[i, s] >= 0:
+                dx = means[i, s, 0] - poses[i, 0]
+                dy = means[i, s, 1] - poses[i, 1]
+                if dx * dx + dy * dy <= r2:
+                    out[i, q] = s
+                    q += 1
+    return out
+
+
+@njit(cache=True)
+def ekf_update_pairs(
+    means: np.ndarray,
+    covs: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    poses: np.ndarray,
+    z: np.ndarray,
+    obs: np.ndarray,
+    r: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """EKF update (``ekf_update``'s arithmetic, ungated) of the (particle, column) pairs ``rows``,
+    ``cols`` (P,) with observations ``z[obs]``, in place; returns the innovations (P, 2) and S (P, 2, 2)."""
+    p = rows.shape[0]
+    innov = np.empty((p, 2))
+    s_out = np.empty((p, 2, 2))
+    one_m = np.empty((1, 1, 2))
+    one_c = np.empty((1, 1, 2, 2))
+    one_p = np.empty((1, 3))
+    one_z = np.empty((1, 2))
+    for a in range(p):
+        i, s, j = rows[a], cols[a], obs[a]
+        one_m[0, 0] = means[i, s]
+        one_c[0, 0] = covs[i, s]
+        one_p[0] = poses[i]
+        one_z[0] = z[j]
+        nm, nc, iv, so, _, _ = ekf_update(one_m, one_c, one_p, one_z, r, False, np.inf)
+        means[i, s] = nm[0, 0]
+        covs[i, s] = nc[0, 0]
+        innov[a] = iv[0, 0]
+        s_out[a] = so[0, 0]
+    return innov, s_out

@@ -45,11 +45,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "scan": {"scan": I, "step": I, "t": F, "ids": A("i8", "n"), "z": A("f8", "n", 2)},
     "end": {"step": I, "scans": I, "t": F},
     # mapper -> pose filter
+    # known association: ``ids`` (K) of the landmarks the scan re-observes; ml: ``labels`` (M, K),
+    # every particle's landmarks near its pose, -1 padding (docs/architecture.md, "Unknown data association")
     "map_prior": {
         "scan": I,
         "step": I,
         "t": F,
-        "ids": A("i8", "K"),
+        "ids?": A("i8", "K"),
+        "labels?": A("i8", "M", "K"),
         "mean": A("f8", "M", "K", 2),
         "cov": A("f8", "M", "K", 2, 2),
         "r": A("f8", 2, 2),
@@ -65,6 +68,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "resampled": B,
         "neff": F,
         "stats": D,
+        # ml association: per particle and observation, the landmark's label, -1 new, -2 rejected
+        "assoc?": A("i8", "M", "n"),
     },
     "pose": {
         "step": I,
@@ -77,15 +82,31 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "last": B,
     },
     # mapper -> evaluator
+    # known association: the mixture estimate of the scan's landmarks by ``ids``; ml: the
+    # highest-weight particle's (``particle``) landmarks near its pose by ``labels``
     "map": {
         "scan": I,
         "step": I,
         "t": F,
-        "ids": A("i8", "K"),
+        "ids?": A("i8", "K"),
+        "labels?": A("i8", "K"),
+        "particle?": I,
         "mean": A("f8", "K", 2),
         "cov": A("f8", "K", 2, 2),
         "r": A("f8", 2, 2),
         "stats": D,
+    },
+    # mapper -> evaluator, ml association only, after the last scan: the highest-weight particle's
+    # whole map in chunks of at most MAP_CHUNK landmarks
+    "map_final": {
+        "scan": I,
+        "chunk": I,
+        "chunks": I,
+        "particle": I,
+        "labels": A("i8", "N"),
+        "mean": A("f8", "N", 2),
+        "cov": A("f8", "N", 2, 2),
+        "evidence": A("f8", "N"),
     },
     # evaluator -> everyone
     "metrics": {
@@ -112,7 +133,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 # Topics whose bytes must be reproduced by replay (simulator inputs are copied, not recomputed).
-OUTPUT_TOPICS = ("map_prior", "particles", "pose", "map", "metrics", "summary")
+OUTPUT_TOPICS = ("map_prior", "particles", "pose", "map", "map_final", "metrics", "summary")
+MAP_CHUNK = 1000  # landmarks per map_final message
+ONE_OF = {"map_prior": ("ids", "labels"), "map": ("ids", "labels")}  # exactly one of these fields
 INPUT_TOPICS = ("world", "control", "truth", "scan", "end")
 # State keyframes (RunConfig.keyframe_every): recomputed by replay like the outputs, byte for byte.
 KEYFRAME_PREFIX = "keyframe/"
@@ -234,6 +257,9 @@ def validate(topic: str, msg: Any) -> dict[str, Any]:
     if len(msg) > len(allowed) or not allowed.issuperset(msg):
         extra = set(msg) - allowed
         raise MessageError(topic, f"unexpected fields {sorted(map(str, extra))}")
+    either = ONE_OF.get(topic)
+    if either is not None and sum(msg.get(name) is not None for name in either) != 1:
+        raise MessageError(topic, f"exactly one of {' and '.join(map(repr, either))} must be present")
     return msg
 
 

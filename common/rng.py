@@ -15,6 +15,7 @@ POSE_PREDICT = 3
 POSE_SCAN = 4
 POSE_RESAMPLE = 5
 MAPPER = 6
+SIM_DETECTION = 7  # missed detections and clutter (scenarios that have them)
 
 
 def step_rng(seed: int, stream: int, step: int) -> np.random.Generator:

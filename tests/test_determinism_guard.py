@@ -56,6 +56,7 @@ OUTPUT_PATH = [
     ROOT / "common" / "models.py",
     ROOT / "common" / "kernels.py",
     ROOT / "common" / "fmath.py",
+    ROOT / "common" / "association.py",
     *sorted((ROOT / "services" / "sim").glob("*.py")),
     *sorted((ROOT / "services" / "pose_filter").glob("*.py")),
     *sorted((ROOT / "services" / "mapper").glob("*.py")),
@@ -69,6 +70,9 @@ VARIANTS = [
     ("covmatch", {}),
     ("anfis", {"r_statistic": "innovation"}),
     ("fastslam1", {"gate_probability": 0.99}),
+    ("fastslam1", {"association": "ml"}),
+    ("fastslam2", {"association": "ml"}),
+    ("nf-pso", {"association": "ml"}),
 ]
 
 

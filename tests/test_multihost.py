@@ -116,7 +116,7 @@ def test_pipeline_across_hosts_matches_single_host(network, tmp_path):
     off: dict[str, list[bytes]] = {}
     run_offline(cfg, sink=lambda s, t, m: off.setdefault(t, []).append(codec.pack(m)))
     for t in OUTPUT_TOPICS:
-        assert [m.data for m in rec.by_topic(t)] == off[t], t
+        assert [m.data for m in rec.by_topic(t)] == off.get(t, []), t
 
 
 @pytest.mark.zenoh

@@ -90,7 +90,8 @@ def test_reprocess_reproduces_every_output_byte_for_byte(recorded: Path, cfg: Ru
     new = tmp_path / RECORDING_NAME
     result = diff_recordings(recorded, new)
     assert result.identical, result.describe()
-    assert set(result.channels) == set(messages.RECOMPUTED_TOPICS)  # the outputs and the state keyframes
+    # the outputs and the state keyframes (map_final exists with unknown association only)
+    assert set(result.channels) == set(messages.RECOMPUTED_TOPICS) - {"map_final"}
     assert all(c.count_a > 0 for c in result.channels.values())
     assert diff_recordings(recorded, new, messages.INPUT_TOPICS).identical
     original = load_recording(recorded)
@@ -184,7 +185,7 @@ def test_reprocessing_a_truncated_recording_gives_a_prefix_of_the_outputs(record
     assert any("inputs end at step" in str(w.message) for w in caught)
     assert not summary["inputs_complete"] and "rmse_position_m" not in summary
     full, new = load_recording(recorded), load_recording(tmp_path / "out" / RECORDING_NAME)
-    for topic in messages.OUTPUT_TOPICS:
+    for topic in (t for t in messages.OUTPUT_TOPICS if t != "map_final"):
         a, b = [m.data for m in full.by_topic(topic)], [m.data for m in new.by_topic(topic)]
         assert len(b) < len(a) and a[: len(b)] == b, topic
     assert len(new.by_topic("particles")) > 0

@@ -100,6 +100,13 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         "neither fused nor fully weighted; 'off' fuses everything (the default unless the recording says otherwise)",
     )
     g.add_argument(
+        "--association",
+        choices=["known", "ml"],
+        help="data association: 'known' uses the source's landmark ids (the default where it has them), 'ml' "
+        "lets each particle associate by maximum likelihood with mutual exclusion, new landmarks below p0 and "
+        "removal by negative evidence, ignoring the ids (docs/usage.md, 'Unknown data association')",
+    )
+    g.add_argument(
         "--known-map",
         action="store_true",
         default=None,
@@ -152,6 +159,7 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
         "r_statistic": getattr(args, "r_statistic", None),
         "known_map": args.known_map,
         "gate_probability": gate if isinstance(gate, float) else None,
+        "association": getattr(args, "association", None),
     }
     if args.variant or any(v is not None for v in overrides.values()):
         keep = {
@@ -165,6 +173,15 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
                 "r_statistic",
                 "known_map",
                 "gate_probability",
+                "association",
+                "association_probability",
+                "new_landmark_probability",
+                "association_pose_spread",
+                "evidence_hit",
+                "evidence_miss",
+                "evidence_view_margin_m",
+                "evidence_confirm",
+                "prior_margin_m",
             )
         }
         variant = args.variant or fc.variant

@@ -18,8 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common.association import ML
 from swarmslam.common.config import RunConfig
-from swarmslam.common.node import Output
+from swarmslam.common.node import InputError, Output
+from swarmslam.services.evaluator.association_eval import AssociationScorer, match_map
 from swarmslam.services.evaluator.step import (
     ErrorAccumulator,
     MapErrorTracker,
@@ -32,7 +34,7 @@ from swarmslam.services.evaluator.step import (
 
 class EvaluatorNode:
     name = "evaluator"
-    inputs = ("world", "truth", "pose", "map", "particles", "end")
+    inputs = ("world", "truth", "scan", "pose", "map", "map_final", "particles", "end")
     outputs = ("metrics", "summary")
 
     def __init__(self, cfg: RunConfig) -> None:
@@ -61,6 +63,15 @@ class EvaluatorNode:
         self.particles_seen = 0
         self.done = False
         self.last_t = 0.0
+        # unknown association (ml): the scans' true ids and the best particle's decisions by scan,
+        # the final map's chunks
+        self.ml = cfg.filter.association == ML
+        self.scorer = AssociationScorer(cfg.filter.particles)
+        self.scan_ids: dict[int, np.ndarray] = {}
+        self.assoc: dict[int, tuple[int, np.ndarray]] = {}
+        self.final_chunks: dict[int, dict[str, Any]] = {}
+        self.final_count: int | None = None
+        self.landmarks_now = 0
 
     @property
     def finished(self) -> bool:
@@ -80,7 +91,16 @@ class EvaluatorNode:
             self.poses[msg["step"]] = msg
         elif topic == "map":
             self.maps[msg["scan"]] = msg
+        elif topic == "scan":
+            if self.ml:
+                self._score(msg["scan"], ids=msg["ids"])
+        elif topic == "map_final":
+            self.final_chunks[msg["chunk"]] = msg
+            self.final_count = msg["chunks"]
         elif topic == "particles":
+            if self.ml and msg.get("assoc") is not None:
+                best = int(np.argmax(msg["logw"]))
+                self._score(msg["scan"], assoc=(best, msg["assoc"][best]))
             st = msg["stats"]
             self.pso_fired += int(st.get("pso_iterations", 0) > 0)
             self.pso_iterations += int(st.get("pso_iterations", 0))
@@ -120,6 +140,9 @@ class EvaluatorNode:
             self.next_scan += 1
         e = self.end
         complete = e is not None and self.next_step > e["step"] and self.next_scan >= e["scans"]
+        if self.ml:  # the final map, all its chunks, and every scan's association scored
+            complete = complete and self.final_count is not None and len(self.final_chunks) == self.final_count
+            complete = complete and not self.scan_ids and not self.assoc
         if complete and self.particles_seen >= e["scans"]:  # every input counted: no race with the last ones
             self.done = True
             out.append(("summary", {"summary": self.summary()}))
@@ -134,7 +157,26 @@ class EvaluatorNode:
             self.scans_posed = p["scans"]
             self.scan_pose[p["scans"] - 1] = None
 
+    def _score(self, scan: int, ids: np.ndarray | None = None, assoc: tuple[int, np.ndarray] | None = None) -> None:
+        """Score a scan's association once both its true ids and the best particle's decisions are in."""
+        if ids is not None:
+            self.scan_ids[scan] = ids
+        if assoc is not None:
+            self.assoc[scan] = assoc
+        if scan in self.scan_ids and scan in self.assoc:
+            true_ids = self.scan_ids.pop(scan)
+            best, decided = self.assoc.pop(scan)
+            if len(true_ids) != len(decided):
+                raise InputError(
+                    f"particles {scan} associate {len(decided)} observations, the scan has {len(true_ids)}"
+                )
+            self.scorer.add(scan, best, decided, true_ids)
+
     def _absorb_map(self, m: dict[str, Any]) -> None:
+        if m.get("labels") is not None:  # ml: per-scan map errors need the final map (summary)
+            self.landmarks_now = int(m["stats"].get("landmarks", len(m["labels"])))
+            self.last_r = m["r"]
+            return
         for i, mu in zip(m["ids"], m["mean"], strict=True):
             self.map_est[int(i)] = mu
         assert self.map_errors is not None
@@ -154,8 +196,8 @@ class EvaluatorNode:
             "head_err_deg": None if sp is None else float(np.degrees(sp["head"])),
             "best_pos_err": None if sp is None else sp["best"],
             "nees": None if sp is None else sp["nees"],
-            "map_rmse": self.map_errors.rmse(),
-            "landmarks": len(self.map_est),
+            "map_rmse": None if self.ml else self.map_errors.rmse(),
+            "landmarks": self.landmarks_now if self.ml else len(self.map_est),
         }
 
     def summary(self) -> dict[str, Any]:
@@ -197,9 +239,24 @@ class EvaluatorNode:
         }
         if fc.gate_probability is not None:
             out["gated_measurements"] = self.gated
+        if self.ml:
+            out.update(self._ml_summary())
         if self.truth_flagged:
             out["steps_without_truth"] = self.steps_without_truth
             est = np.array([e for e, _ in self.path]).reshape(-1, 3)
             true = np.array([t for _, t in self.path]).reshape(-1, 3)
             out.update(aligned_errors(self.map_est, self.truth_map, est, true) or {})
+        return out
+
+    def _ml_summary(self) -> dict[str, Any]:
+        """The final map matched to the truth, and where the observations went (true ids known)."""
+        assert self.truth_map is not None
+        chunks = [self.final_chunks[c] for c in sorted(self.final_chunks)]
+        labels = np.concatenate([c["labels"] for c in chunks]) if chunks else np.zeros(0, dtype=np.int64)
+        mean = np.concatenate([c["mean"] for c in chunks]) if chunks else np.zeros((0, 2))
+        matched = match_map(mean, self.truth_map)
+        self.map_est = matched.pop("pairs")  # true id -> its matched estimate, for the aligned figures
+        out: dict[str, Any] = {"association": ML, "final_map_labels": len(labels), **matched}
+        if self.scorer.observations:
+            out.update(self.scorer.summary(self.truth_map, labels))
         return out

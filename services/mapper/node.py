@@ -22,18 +22,21 @@ import numpy as np
 
 from swarmslam.common import fmath as fm
 from swarmslam.common import state as saved
+from swarmslam.common.association import ML, known_only
 from swarmslam.common.config import RunConfig
-from swarmslam.common.messages import keyframe_topic
+from swarmslam.common.messages import MAP_CHUNK, keyframe_topic
 from swarmslam.common.models import gate_threshold
 from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
 from swarmslam.services.mapper.adapt_r import make_adapter
+from swarmslam.services.mapper.associated_maps import AssociatedMaps, Prior
+from swarmslam.services.mapper.ekf import EkfUpdate
 from swarmslam.services.mapper.step import LandmarkMaps, gate_counts
 
 
 class MapperNode:
     name = "mapper"
     inputs = ("world", "scan", "particles", "end")
-    outputs = ("map_prior", "map", keyframe_topic("mapper"))
+    outputs = ("map_prior", "map", "map_final", keyframe_topic("mapper"))
 
     def __init__(self, cfg: RunConfig) -> None:
         self.cfg = cfg
@@ -49,6 +52,14 @@ class MapperNode:
         self.total_scans: int | None = None
         self.consumed: dict[str, int] = {}  # input topic -> seq of the last message the state includes
         self.sent: dict[str, int] = {}  # output topic -> messages produced
+        # unknown association (ml): per-particle maps, each particle's pose after the last scan,
+        # the prior sent for the scan in progress, the particle whose map the final map is
+        self.ml = cfg.filter.association == ML
+        self.amaps: AssociatedMaps | None = None
+        self.last_poses: np.ndarray | None = None
+        self.prior: Prior | None = None
+        self.best = 0
+        self.final_sent = False
 
     @property
     def finished(self) -> bool:
@@ -60,10 +71,13 @@ class MapperNode:
                 self.maps = LandmarkMaps(self.cfg.filter.particles)
                 if self.cfg.filter.known_map:
                     self.maps.add_known(msg["ids"], msg["landmarks"])
+                if self.ml:
+                    self.amaps = AssociatedMaps(self.cfg.filter.particles)
+                    self.last_poses = np.tile(msg["start_pose"], (self.cfg.filter.particles, 1))
         elif topic == "scan":
             if msg["scan"] < self.k or msg["scan"] in self.scans:
                 raise InputError(f"scan {msg['scan']} is a repeat (already processed or buffered)")
-            self.scans[msg["scan"]] = msg
+            self.scans[msg["scan"]] = known_only(msg) if self.cfg.filter.association != ML else msg
         elif topic == "particles":
             m = msg["poses"].shape[0]
             if m != self.cfg.filter.particles:
@@ -72,6 +86,8 @@ class MapperNode:
                 raise InputError(f"particles for scan {msg['scan']} are a repeat (already processed or buffered)")
             if np.any(msg["ancestors"] < 0) or np.any(msg["ancestors"] >= m):
                 raise InputError("particles message has ancestor indices out of range")
+            if self.ml and msg.get("assoc") is None:
+                raise InputError("particles message has no association, and this mapper runs --association ml")
             self.particles[msg["scan"]] = msg
         elif topic == "end":
             self.total_scans = msg["scans"]
@@ -86,6 +102,9 @@ class MapperNode:
             scan = self.scans.get(self.k)
             if scan is None:
                 break
+            if not self.prior_sent and self.ml:
+                out.append(("map_prior", self._ml_prior(scan)))
+                self.prior_sent = True
             if not self.prior_sent:
                 known, _ = maps.split(scan["ids"])
                 ids = scan["ids"][known]
@@ -109,13 +128,140 @@ class MapperNode:
             if p is None:
                 break
             scan = self.scans.pop(self.k)
-            out.append(("map", self._update(scan, p)))
+            out.append(("map", self._ml_update(scan, p) if self.ml else self._update(scan, p)))
             self.consumed.update(scan=scan["seq"], particles=p["seq"])
             self.k += 1
             self.prior_sent = False
             every = self.cfg.keyframe_every
             if every and self.k % every == 0:
                 out.append((keyframe_topic(self.name), self._keyframe(scan, sent_with(self.sent, out))))
+        if self.ml and self.finished and not self.final_sent:
+            out.extend(("map_final", chunk) for chunk in self._final_map())
+            self.final_sent = True
+        return out
+
+    # -- unknown association ------------------------------------------------------------------
+    def _prior_radius(self) -> float:
+        return self.cfg.scenario.max_range + self.cfg.filter.prior_margin_m
+
+    def _ml_prior(self, scan: dict[str, Any]) -> dict[str, Any]:
+        """Every particle's landmarks near its pose after the last scan (max range plus a margin)."""
+        assert self.amaps is not None and self.last_poses is not None
+        self.prior = self.amaps.prior(self.last_poses, self._prior_radius())
+        return {
+            "scan": self.k,
+            "step": scan["step"],
+            "t": scan["t"],
+            "labels": self.prior.labels,
+            "mean": self.prior.mean,
+            "cov": self.prior.cov,
+            "r": self.adapter.r.copy(),
+        }
+
+    def _ml_update(self, scan: dict[str, Any], p: dict[str, Any]) -> dict[str, Any]:
+        """Apply the pose filter's association, adapt R on the best particle's pairs, publish its map."""
+        amaps, prior = self.amaps, self.prior
+        assert amaps is not None and prior is not None
+        if p["step"] != scan["step"]:
+            raise RuntimeError(f"particles {p['scan']} are for step {p['step']}, scan is at {scan['step']}")
+        f, sc = self.cfg.filter, self.cfg.scenario
+        r = self.adapter.r.copy()
+        assoc, poses = p["assoc"], p["poses"]
+        if assoc.shape[1] != len(scan["z"]):
+            raise RuntimeError(
+                f"particles {p['scan']} associate {assoc.shape[1]} observations, the scan has {len(scan['z'])}"
+            )
+        try:
+            applied = amaps.apply(
+                prior,
+                assoc,
+                poses,
+                scan["z"],
+                r,
+                scan["scan"],
+                hit=f.evidence_hit,
+                miss=f.evidence_miss,
+                max_range=sc.max_range,
+                fov_deg=sc.fov_deg,
+                view_margin=f.evidence_view_margin_m,
+            )
+        except ValueError as exc:
+            raise RuntimeError(f"particles {p['scan']}: {exc}") from None
+        best = int(np.argmax(p["logw"]))
+        stats: dict[str, Any] = {
+            "reobserved": int(applied.associated[best]),
+            "new": int(applied.new[best]),
+            "rejected": int(applied.rejected[best]),
+            "removed": int(applied.removed[best]),
+            "associated_total": int(applied.associated.sum()),
+            "new_total": int(applied.new.sum()),
+            "rejected_total": int(applied.rejected.sum()),
+            "removed_total": int(applied.removed.sum()),
+        }
+        # the R adaptation sees one particle's associated pairs: the one of highest weight before this
+        # scan (the best after it would be chosen for its small innovations, and bias R low)
+        mine = applied.rows == int(np.argmax(self.w_prior))
+        if mine.any():
+            n = int(mine.sum())
+            upd = EkfUpdate(
+                np.zeros((1, n, 2)),
+                np.zeros((1, n, 2, 2)),
+                applied.innovation[mine][None],
+                applied.s[mine][None],
+                applied.hph[mine][None],
+            )
+            set_context = getattr(self.adapter, "set_context", None)
+            if set_context is not None:
+                set_context(scan["scan"], applied.labels[mine], np.ones(1))
+            _, astats = self.adapter.update(upd, np.ones(1))
+            stats.update(astats)
+        near = amaps.particle_map(best, poses, self._prior_radius())
+        stats["landmarks"] = int(amaps.sizes()[best])
+        w = fm.exp(p["logw"])
+        self.w_prior = np.full_like(w, 1.0 / len(w)) if p["resampled"] else w
+        if p["resampled"]:
+            amaps.reorder(p["ancestors"])
+            self.last_poses = poses[p["ancestors"]]
+            self.best = int(np.flatnonzero(p["ancestors"] == best)[0]) if np.any(p["ancestors"] == best) else 0
+        else:
+            self.last_poses = poses.copy()
+            self.best = best
+        return {
+            "scan": scan["scan"],
+            "step": scan["step"],
+            "t": scan["t"],
+            "labels": near["labels"],
+            "particle": best,
+            "mean": near["mean"],
+            "cov": near["cov"],
+            "r": self.adapter.r.copy(),
+            "stats": stats,
+        }
+
+    def _final_map(self) -> list[dict[str, Any]]:
+        """The final map: the last best particle's confirmed landmarks (evidence at least
+        ``evidence_confirm``), in chunks of at most MAP_CHUNK landmarks."""
+        assert self.amaps is not None
+        whole = self.amaps.particle_map(self.best)
+        keep = whole["evidence"] >= self.cfg.filter.evidence_confirm  # tentative landmarks are not the map
+        whole = {k: v[keep] for k, v in whole.items()}
+        n = len(whole["labels"])
+        chunks = max(1, -(-n // MAP_CHUNK))
+        out = []
+        for c in range(chunks):
+            sl = slice(c * MAP_CHUNK, (c + 1) * MAP_CHUNK)
+            out.append(
+                {
+                    "scan": self.k - 1,
+                    "chunk": c,
+                    "chunks": chunks,
+                    "particle": self.best,
+                    "labels": whole["labels"][sl],
+                    "mean": whole["mean"][sl],
+                    "cov": whole["cov"][sl],
+                    "evidence": whole["evidence"][sl],
+                }
+            )
         return out
 
     def _update(self, scan: dict[str, Any], p: dict[str, Any]) -> dict[str, Any]:
@@ -180,8 +326,13 @@ class MapperNode:
                 "adapter": self.adapter.state(),
                 "w_prior": self.w_prior.copy(),
                 "next_scan": self.k,
+                **(self._ml_state() if self.ml else {}),
             },
         }
+
+    def _ml_state(self) -> dict[str, Any]:
+        assert self.amaps is not None and self.last_poses is not None
+        return {"associated": self.amaps.state(), "last_poses": self.last_poses.copy(), "best": self.best}
 
     def restore(self, keyframe: dict[str, Any]) -> dict[str, int]:
         """Continue from ``keyframe`` (after the world message); return the output counts to stamp on from.
@@ -205,6 +356,20 @@ class MapperNode:
         maps = LandmarkMaps(m, capacity)
         maps.insert(ids, means, covs)
         self.maps = maps
+        if self.ml:
+            a = saved.field(st, "associated")
+            labels = saved.array(a, "labels", "i8", m, "C", sizes=sizes)
+            amaps = AssociatedMaps(m, max(1, labels.shape[1]))
+            amaps.load(
+                labels,
+                saved.array(a, "means", "f8", m, "C", 2, sizes=sizes),
+                saved.array(a, "covs", "f8", m, "C", 2, 2, sizes=sizes),
+                saved.array(a, "evidence", "f8", m, "C", sizes=sizes),
+            )
+            self.amaps = amaps
+            self.last_poses = saved.array(st, "last_poses", "f8", m, 3)
+            self.best = saved.integer(st, "best")
+            self.prior, self.final_sent = None, False
         self.w_prior, self.k, self.prior_sent = w_prior, next_scan, False
         self.scans, self.particles = {}, {}
         self.consumed, self.sent = resumed_counts(keyframe, self)

@@ -39,10 +39,21 @@ class ScanObservation:
     cov: np.ndarray
     r: np.ndarray
     gate: float | None = None
+    # unknown association: which (particle, observation) pairs have a landmark (M, K); the others
+    # (new landmarks, rejected) weigh the new-landmark log-likelihood ``logp0`` (common/association.py)
+    used: np.ndarray | None = None
+    logp0: float = 0.0
 
     @property
     def k(self) -> int:
         return int(self.z.shape[0])
+
+    @property
+    def k_associated(self) -> int:
+        """Observations with a landmark: all of them with known ids, else the median over particles."""
+        if self.used is None:
+            return self.k
+        return int(np.median(self.used.sum(axis=1)))
 
 
 def innovations(poses: np.ndarray, obs: ScanObservation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -62,7 +73,12 @@ def scan_terms(poses: np.ndarray, obs: ScanObservation) -> tuple[np.ndarray, np.
     c = np.ascontiguousarray
     flat = c(poses, dtype=np.float64).reshape(-1, 3)
     gate = np.inf if obs.gate is None else float(obs.gate)
-    fit, ll = K.scan_terms(flat, c(obs.z), c(obs.mean), c(obs.cov), c(obs.r), gate)
+    if obs.used is not None:
+        fit, ll = K.scan_terms_associated(
+            flat, c(obs.z), c(obs.mean), c(obs.cov), c(obs.used), c(obs.r), gate, float(obs.logp0)
+        )
+    else:
+        fit, ll = K.scan_terms(flat, c(obs.z), c(obs.mean), c(obs.cov), c(obs.r), gate)
     return fit.reshape(poses.shape[:-1]), ll.reshape(poses.shape[:-1])
 
 

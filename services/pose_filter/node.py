@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common import state as saved
+from swarmslam.common.association import ML, NEW, REJECTED, known_only
 from swarmslam.common.config import RunConfig
 from swarmslam.common.messages import keyframe_topic
 from swarmslam.common.models import MotionModel
@@ -61,7 +62,7 @@ class PoseFilterNode:
             self.controls[msg["step"]] = msg
         elif topic == "scan":
             _accept(self.scans, msg["scan"], self.pf.scans if self.pf else 0, "scan")
-            self.scans[msg["scan"]] = msg
+            self.scans[msg["scan"]] = known_only(msg) if self.cfg.filter.association != ML else msg
         elif topic == "map_prior":
             m = msg["mean"].shape[0]
             if m != self.cfg.filter.particles:
@@ -114,6 +115,8 @@ class PoseFilterNode:
             raise RuntimeError(f"scan {scan['scan']} is at step {scan['step']}, the control flagged step {c['step']}")
         if prior["step"] != scan["step"]:
             raise RuntimeError(f"map prior {prior['scan']} is for step {prior['step']}, scan is at {scan['step']}")
+        if self.cfg.filter.association == ML:
+            return self._ml_scan(c, scan, prior)
         rows = scan_rows(scan["ids"], prior["ids"])
         if rows is None:
             missing = sorted(set(prior["ids"].tolist()) - set(scan["ids"].tolist()))
@@ -133,6 +136,37 @@ class PoseFilterNode:
             "stats": res.stats,
         }
         return [("particles", particles), self._pose(c, est)]
+
+    def _ml_scan(self, c: dict[str, Any], scan: dict[str, Any], prior: dict[str, Any]) -> list[Output]:
+        """A scan with unknown association: each particle associates, then samples and weights."""
+        pf = self.pf
+        assert pf is not None
+        if prior.get("labels") is None:
+            raise RuntimeError(
+                f"map prior {prior['scan']} names landmark ids, and this pose filter runs --association ml"
+            )
+        obs, assoc = pf.associate(scan["z"], prior["labels"], prior["mean"], prior["cov"], prior["r"])
+        res = pf.update(obs, n_new=0)
+        best = int(np.argmax(res.logw))
+        stats = {
+            **res.stats,
+            "reobserved": int(np.sum(assoc[best] >= 0)),
+            "new": int(np.sum(assoc[best] == NEW)),
+            "rejected": int(np.sum(assoc[best] == REJECTED)),
+        }
+        particles = {
+            "scan": scan["scan"],
+            "step": scan["step"],
+            "t": scan["t"],
+            "poses": res.poses,
+            "logw": res.logw,
+            "ancestors": res.ancestors,
+            "resampled": res.resampled,
+            "neff": res.neff,
+            "stats": stats,
+            "assoc": assoc,
+        }
+        return [("particles", particles), self._pose(c, pose_estimate(res.poses, res.logw))]
 
     # -- keyframes ----------------------------------------------------------------------------
     def _keyframe(self, c: dict[str, Any], sent: dict[str, int]) -> dict[str, Any]:

@@ -228,6 +228,8 @@ def linearised_posterior(
         pht = fm.matmul(p, np.swapaxes(h, -1, -2))  # (M, 3, 2)
         t_inv, _ = inv2(fm.matmul(h, pht) + s[:, k])
         gain = fm.matmul(pht, t_inv)
+        if obs.used is not None:  # observation k without a landmark for a particle: no update there
+            gain = gain * obs.used[:, k, None, None]
         resid = v[:, k] - fm.matvec(h, delta_pose(mode, x))  # z - h(x) - H (mode - x)
         mode = mode + fm.matvec(gain, resid)
         mode[:, 2] = wrap(mode[:, 2])
@@ -249,7 +251,7 @@ def sample_pso(
     particles whose pbest moved, and swarms that fired; step.py adds Neff before and after.
     """
     init_rng, swarm_rng, draw_rng = rng.spawn(3)  # the final draw does not shift with the iteration count
-    threshold = fitness_threshold(cfg.pso_threshold_quantile, obs.k)
+    threshold = fitness_threshold(cfg.pso_threshold_quantile, obs.k_associated)
     corrected = cfg.weighting == "corrected"
     if corrected:
         x0 = sample_gauss3(poses, pv, init_rng, jitter=PRIOR_JITTER)

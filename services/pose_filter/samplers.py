@@ -51,6 +51,8 @@ def gaussian_proposal(poses: np.ndarray, pv: np.ndarray, obs: ScanObservation) -
         pht = fm.matmul(p, np.swapaxes(hv, -1, -2))  # (M, 3, 2)
         t_inv, _ = inv2(fm.matmul(hv, pht) + s)
         gain = fm.matmul(pht, t_inv)
+        if obs.used is not None:  # a particle whose observation k has no landmark leaves its proposal
+            gain = gain * obs.used[:, k, None, None]
         if obs.gate is not None:
             gain = gain * (mahalanobis2(v, t_inv) <= obs.gate)[:, None, None]
         xv = xv + fm.matvec(gain, v)

@@ -16,6 +16,7 @@ import numpy as np
 
 from swarmslam.common import fmath as fm
 from swarmslam.common import kernels as K
+from swarmslam.common.association import log_p0
 from swarmslam.common.config import FilterConfig, Scenario
 from swarmslam.common.models import MotionModel, gate_threshold, wrap
 from swarmslam.common.rng import POSE_PREDICT, POSE_RESAMPLE, POSE_SCAN, step_rng
@@ -60,6 +61,47 @@ class PoseFilter:
         self.resampler = RESAMPLERS["systematic"]
         self.scans = 0
         self._interval_rng: np.random.Generator | None = None
+        self.logp0 = log_p0(scenario.r_filter(), fcfg.association_probability)
+        self.assoc_d2 = -2.0 * math.log1p(-fcfg.association_probability)
+        self.new_d2 = -2.0 * math.log1p(-fcfg.new_landmark_probability)
+
+    # -- unknown association --------------------------------------------------------------------
+    def associate(
+        self, z: np.ndarray, labels: np.ndarray, mean: np.ndarray, cov: np.ndarray, r: np.ndarray
+    ) -> tuple[ScanObservation, np.ndarray]:
+        """Each particle's association of observations ``z`` (n, 2) with its prior landmarks
+        (``labels`` (M, K), -1 padding; ``mean``, ``cov``) at its predicted pose, with the motion
+        covariance where the sampler keeps one (FastSLAM 2.0's proposal, corrected PSO).
+
+        With ``association_pose_spread`` the particle set's weighted pose covariance is added to
+        every particle's S for the association (not for the weights): FastSLAM 1.0's particles
+        carry no pose uncertainty of their own, and at a loop closure the drift of the whole set
+        can be many σ of R, so without it every old landmark would be re-created as new.
+
+        Returns the scan observation for the sampler (per particle, observation j's landmark) and
+        ``assoc`` (M, n): the landmark's label, NEW or REJECTED (common/association.py).
+        """
+        c = np.ascontiguousarray
+        m, n = len(self.poses), len(z)
+        pv = self.pv if self.with_cov else np.zeros((m, 3, 3))
+        if self.cfg.association_pose_spread:  # the particle set's spread: how far the map may be off
+            _, spread = K.pose_moments(self.poses, W.weights(self.logw))
+            pv = pv + spread
+        col, _ = K.associate(
+            c(self.poses), c(z, dtype=np.float64), c(mean), c(cov), c(labels >= 0), c(r), c(pv), self.assoc_d2, self.new_d2
+        )
+        used = col >= 0
+        rows = np.arange(m)[:, None]
+        safe = np.maximum(col, 0)
+        if mean.shape[1] == 0:  # no landmark near any particle: every observation is new
+            lm_mean, lm_cov = np.zeros((m, n, 2)), np.broadcast_to(np.eye(2), (m, n, 2, 2)).copy()
+            assoc = col
+        else:
+            lm_mean = np.where(used[..., None], mean[rows, safe], 0.0)
+            lm_cov = np.where(used[..., None, None], cov[rows, safe], np.eye(2))
+            assoc = np.where(used, labels[rows, safe], col)
+        obs = ScanObservation(c(z, dtype=np.float64), lm_mean, lm_cov, r, used=used, logp0=self.logp0)
+        return obs, assoc
 
     # -- control step -------------------------------------------------------------------------
     def predict(self, u: np.ndarray, dt: float) -> None:

@@ -15,7 +15,7 @@ import numpy as np
 
 from swarmslam.common import fmath as fm
 from swarmslam.common.config import Scenario
-from swarmslam.common.rng import SIM_CONTROL, SIM_SCAN, step_rng
+from swarmslam.common.rng import SIM_CONTROL, SIM_DETECTION, SIM_SCAN, step_rng
 from swarmslam.common.world import World
 
 Output = tuple[str, dict[str, Any]]
@@ -180,6 +180,24 @@ class Simulator:
         z[:, 0] = np.sqrt(dx * dx + dy * dy) + rng.standard_normal(n) * self.sr[0]
         b = fm.arctan2(dy, dx) - pose[2] + rng.standard_normal(n) * self.sr[1]
         z[:, 1] = np.mod(b + np.pi, 2 * np.pi) - np.pi
-        msg = {"scan": st.scans, "step": st.step, "t": t, "ids": w.landmark_ids[idx].astype(np.int64), "z": z}
+        ids = w.landmark_ids[idx].astype(np.int64)
+        if sc.detection_probability < 1.0 or sc.clutter_rate > 0.0:
+            ids, z = self._detections(ids, z, step_rng(self.seed, SIM_DETECTION, st.step))
+        msg = {"scan": st.scans, "step": st.step, "t": t, "ids": ids, "z": z}
         st.scans += 1
         return msg
+
+    def _detections(self, ids: np.ndarray, z: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Drop each detection with probability 1 - detection_probability, add Poisson(clutter_rate)
+        false ones (id -1) uniform over the sensor's field, and shuffle, so order tells nothing."""
+        sc = self.sc
+        keep = rng.random(len(ids)) < sc.detection_probability
+        n = int(rng.poisson(sc.clutter_rate)) if sc.clutter_rate > 0.0 else 0
+        half = math.radians(min(sc.fov_deg, 360.0)) / 2.0
+        fake = np.empty((n, 2))
+        fake[:, 0] = sc.max_range * np.sqrt(rng.random(n))  # uniform over the field's area
+        fake[:, 1] = rng.uniform(-half, half, n)
+        all_ids = np.concatenate([ids[keep], np.full(n, -1, dtype=np.int64)])
+        all_z = np.concatenate([z[keep], fake])
+        order = rng.permutation(len(all_ids))
+        return all_ids[order], all_z[order]
