@@ -51,30 +51,49 @@ def predict_noisy(
     model: int,
     wheelbase: float,
     dt: float,
+    encoder_offset: float = 0.0,
 ) -> np.ndarray:
     """Each particle moved by the control plus its own noise ``chol @ normal`` (Bailey's predict).
 
-    ``model`` 0 is the bicycle (speed, steer, ``wheelbase``), 1 the unicycle (speed, turn rate).
+    ``model`` 0 is the bicycle (speed, steer, ``wheelbase``), 1 the unicycle (speed, turn rate),
+    2 the Ackermann vehicle of the Victoria Park data (encoder speed, steer; ``_move``).
     """
     m = poses.shape[0]
     out = np.empty((m, 3))
     for i in range(m):
         a = u0 + chol[0, 0] * normals[i, 0] + chol[0, 1] * normals[i, 1]
         b = u1 + chol[1, 0] * normals[i, 0] + chol[1, 1] * normals[i, 1]
-        _move(poses, out, i, a, b, model, wheelbase, dt)
+        _move(poses, out, i, a, b, model, wheelbase, dt, encoder_offset)
     return out
 
 
 @njit(cache=True, inline="always")
 def _move(
-    poses: np.ndarray, out: np.ndarray, i: int, a: float, b: float, model: int, wheelbase: float, dt: float
+    poses: np.ndarray,
+    out: np.ndarray,
+    i: int,
+    a: float,
+    b: float,
+    model: int,
+    wheelbase: float,
+    dt: float,
+    encoder_offset: float = 0.0,
 ) -> None:
+    """Model 2 (Ackermann, pose at the rear axle's centre): the encoder wheel sits ``encoder_offset``
+    (H) left of that centre, so the centre moves at vc = a / (1 - tan(b) H / L); then
+    x += dt vc cos φ, y += dt vc sin φ, φ += dt vc tan(b) / L."""
     x, y, phi = poses[i, 0], poses[i, 1], poses[i, 2]
     vdt = a * dt
     if model == 0:
         out[i, 0] = x + vdt * math.cos(b + phi)
         out[i, 1] = y + vdt * math.sin(b + phi)
         out[i, 2] = wrap1(phi + vdt * math.sin(b) / wheelbase)
+    elif model == 2:
+        tb = math.tan(b)
+        vcdt = vdt / (1.0 - tb * encoder_offset / wheelbase)
+        out[i, 0] = x + vcdt * math.cos(phi)
+        out[i, 1] = y + vcdt * math.sin(phi)
+        out[i, 2] = wrap1(phi + vcdt * tb / wheelbase)
     else:
         out[i, 0] = x + vdt * math.cos(phi)
         out[i, 1] = y + vdt * math.sin(phi)
@@ -245,7 +264,15 @@ def ekf_update(
 
 @njit(cache=True)
 def predict_with_covariance(
-    poses: np.ndarray, pv: np.ndarray, u0: float, u1: float, q: np.ndarray, model: int, wheelbase: float, dt: float
+    poses: np.ndarray,
+    pv: np.ndarray,
+    u0: float,
+    u1: float,
+    q: np.ndarray,
+    model: int,
+    wheelbase: float,
+    dt: float,
+    encoder_offset: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Noise-free move and motion covariance Pv ← Gv Pv Gvᵀ + Gu Q Guᵀ per particle (FastSLAM 2.0, PSO).
 
@@ -260,19 +287,33 @@ def predict_with_covariance(
     gu = np.zeros((3, 2))
     t = np.empty((3, 2))
     a_ = np.empty((3, 3))
+    tb = math.tan(u1)
+    den = 1.0 - tb * encoder_offset / wheelbase  # Ackermann: vc = k u0, k = 1 / den
+    k = 1.0 / den
+    sec2 = 1.0 + tb * tb
+    dk = encoder_offset / wheelbase * sec2 / (den * den)  # dk/du1
     for i in range(m):
         phi = poses[i, 2]
         ang = u1 + phi if model == 0 else phi
         s, c = math.sin(ang), math.cos(ang)
-        ga, gb = -vdt * s, vdt * c
-        gu[0, 0] = dt * c
-        gu[1, 0] = dt * s
+        if model == 2:
+            ga, gb = -vdt * k * s, vdt * k * c
+            gu[0, 0] = dt * k * c
+            gu[1, 0] = dt * k * s
+            gu[2, 0] = dt * k * tb / wheelbase
+            gu[0, 1] = vdt * dk * c
+            gu[1, 1] = vdt * dk * s
+            gu[2, 1] = vdt * (dk * tb + k * sec2) / wheelbase
+        else:
+            ga, gb = -vdt * s, vdt * c
+            gu[0, 0] = dt * c
+            gu[1, 0] = dt * s
         if model == 0:
             gu[0, 1] = -vdt * s
             gu[1, 1] = vdt * c
             gu[2, 0] = dt * math.sin(u1) / wheelbase
             gu[2, 1] = vdt * math.cos(u1) / wheelbase
-        else:
+        elif model == 1:
             gu[2, 1] = dt
         p = pv[i]
         for j in range(3):  # A = Gv P
@@ -286,7 +327,7 @@ def predict_with_covariance(
             pv_out[i, r, 0] = a_[r, 0] + ga * a_[r, 2] + t[r, 0] * gu[0, 0] + t[r, 1] * gu[0, 1]
             pv_out[i, r, 1] = a_[r, 1] + gb * a_[r, 2] + t[r, 0] * gu[1, 0] + t[r, 1] * gu[1, 1]
             pv_out[i, r, 2] = a_[r, 2] + t[r, 0] * gu[2, 0] + t[r, 1] * gu[2, 1]
-        _move(poses, out, i, u0, u1, model, wheelbase, dt)
+        _move(poses, out, i, u0, u1, model, wheelbase, dt, encoder_offset)
     return out, pv_out
 
 
@@ -322,8 +363,8 @@ def warm_up() -> None:
     poses, w = np.zeros((2, 3)), np.full(2, 0.5)
     eye2, pv = np.eye(2), np.zeros((2, 3, 3))
     z, lm, cov = np.array([[5.0, 0.1]]), np.full((2, 1, 2), 3.0), np.broadcast_to(eye2, (2, 1, 2, 2)).copy()
-    predict_noisy(poses, 1.0, 0.0, np.zeros((2, 2)), eye2, 0, 4.0, 0.1)
-    predict_with_covariance(poses, pv, 1.0, 0.0, eye2, 0, 4.0, 0.1)
+    predict_noisy(poses, 1.0, 0.0, np.zeros((2, 2)), eye2, 0, 4.0, 0.1, 0.0)
+    predict_with_covariance(poses, pv, 1.0, 0.0, eye2, 0, 4.0, 0.1, 0.0)
     pose_moments(poses, w)
     scan_terms(poses, z, lm, cov, eye2, np.inf)
     ekf_update(lm, cov, poses, z, eye2, False, np.inf)

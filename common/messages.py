@@ -37,6 +37,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "motion_model": S,
         "wheelbase": F,
         "r_true?": A("f8", 2, 2),
+        # the vehicle, where the source says more than a bicycle or unicycle at the sensor:
+        # ackermann's encoder wheel offset H (m, left of the rear axle's centre), the sensor's mount
+        # (ahead, left; m) in the vehicle frame, the point the truth refers to, and whether the
+        # truth has a heading (GPS has none)
+        "encoder_offset?": F,
+        "sensor_offset?": A("f8", 2),
+        "truth_point?": A("f8", 2),
+        "truth_heading?": B,
     },
     "control": {"step": I, "t": F, "dt": F, "u": A("f8", 2), "scan_follows": B, "last": B},
     # valid: absent or True for a simulator; an importer of real data sets it, False where the

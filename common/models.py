@@ -207,26 +207,111 @@ def unicycle_jacobians(pose: np.ndarray, v: float, w: float, dt: float) -> tuple
     return gv, gu
 
 
+# --- Ackermann vehicle with an encoder off the axle's centre (the Victoria Park utility car) -----
+
+
+def ackermann_predict(
+    pose: np.ndarray, v: np.ndarray | float, g: np.ndarray | float, wheelbase: float, encoder_offset: float, dt: float
+) -> np.ndarray:
+    """Move rear-axle poses (..., 3) by encoder speed ``v`` and steer ``g``: the numpy reference of
+    ``kernels._move``'s model 2, which the filter runs."""
+    x, y, phi = pose[..., 0], pose[..., 1], pose[..., 2]
+    tg = np.tan(g)
+    vcdt = v * dt / (1.0 - tg * encoder_offset / wheelbase)
+    out = np.empty(np.broadcast(x, np.asarray(vcdt)).shape + (3,))
+    out[..., 0] = x + vcdt * fm.cos(phi)
+    out[..., 1] = y + vcdt * fm.sin(phi)
+    out[..., 2] = wrap(phi + vcdt * tg / wheelbase)
+    return out
+
+
+def ackermann_jacobians(
+    pose: np.ndarray, v: float, g: float, wheelbase: float, encoder_offset: float, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of ``ackermann_predict`` w.r.t. pose (..., 3, 3) and control (..., 3, 2)."""
+    phi = pose[..., 2]
+    s, c = fm.sin(phi), fm.cos(phi)
+    tg = math.tan(g)
+    den = 1.0 - tg * encoder_offset / wheelbase
+    k, sec2 = 1.0 / den, 1.0 + tg * tg
+    dk = encoder_offset / wheelbase * sec2 / (den * den)
+    gv = np.zeros(phi.shape + (3, 3))
+    gv[..., 0, 0] = gv[..., 1, 1] = gv[..., 2, 2] = 1.0
+    gv[..., 0, 2] = -v * dt * k * s
+    gv[..., 1, 2] = v * dt * k * c
+    gu = np.zeros(phi.shape + (3, 2))
+    gu[..., 0, 0] = dt * k * c
+    gu[..., 1, 0] = dt * k * s
+    gu[..., 2, 0] = dt * k * tg / wheelbase
+    gu[..., 0, 1] = v * dt * dk * c
+    gu[..., 1, 1] = v * dt * dk * s
+    gu[..., 2, 1] = v * dt * (dk * tg + k * sec2) / wheelbase
+    return gv, gu
+
+
+def sensor_poses(poses: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
+    """The sensor's pose (..., 3) for vehicle poses (..., 3), the sensor mounted at ``offset``
+    (ahead, left) in the vehicle frame and facing its heading; ``poses`` itself for no offset."""
+    if offset is None:
+        return poses
+    c, s = fm.cos(poses[..., 2]), fm.sin(poses[..., 2])
+    out = np.array(poses, dtype=np.float64, copy=True)
+    out[..., 0] = poses[..., 0] + offset[0] * c - offset[1] * s
+    out[..., 1] = poses[..., 1] + offset[0] * s + offset[1] * c
+    return out
+
+
+def vehicle_poses(sensor: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
+    """The inverse of :func:`sensor_poses`."""
+    if offset is None:
+        return sensor
+    c, s = fm.cos(sensor[..., 2]), fm.sin(sensor[..., 2])
+    out = np.array(sensor, dtype=np.float64, copy=True)
+    out[..., 0] = sensor[..., 0] - offset[0] * c + offset[1] * s
+    out[..., 1] = sensor[..., 1] - offset[0] * s - offset[1] * c
+    return out
+
+
+def sensor_jacobian(poses: np.ndarray, offset: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """∂ sensor pose / ∂ vehicle pose (..., 3, 3) (or its inverse): the identity but for column 2."""
+    c, s = fm.cos(poses[..., 2]), fm.sin(poses[..., 2])
+    j = np.zeros(poses.shape[:-1] + (3, 3))
+    j[..., 0, 0] = j[..., 1, 1] = j[..., 2, 2] = 1.0
+    sign = -1.0 if inverse else 1.0
+    j[..., 0, 2] = sign * (-offset[0] * s - offset[1] * c)
+    j[..., 1, 2] = sign * (offset[0] * c - offset[1] * s)
+    return j
+
+
+MOTION_MODELS = ("bicycle", "unicycle", "ackermann")
+
+
 class MotionModel:
-    """A motion model chosen by name: ``bicycle`` (V, steer; Bailey) or ``unicycle`` (v, omega).
+    """A motion model chosen by name: ``bicycle`` (V, steer; Bailey), ``unicycle`` (v, omega), or
+    ``ackermann`` (encoder speed, steer; pose at the rear axle, encoder ``encoder_offset`` left).
 
     ``predict(pose, u0, u1, dt)`` and ``jacobians(pose, u0, u1, dt)`` share one signature so the
     samplers never need to know which model they drive.
     """
 
-    def __init__(self, name: str, wheelbase: float = 4.0) -> None:
-        if name not in ("bicycle", "unicycle"):
-            raise ValueError(f"unknown motion model {name!r}: use 'bicycle' or 'unicycle'")
+    def __init__(self, name: str, wheelbase: float = 4.0, encoder_offset: float = 0.0) -> None:
+        if name not in MOTION_MODELS:
+            raise ValueError(f"unknown motion model {name!r}: use one of {', '.join(MOTION_MODELS)}")
         self.name = name
         self.wheelbase = float(wheelbase)
-        self.code = 0 if name == "bicycle" else 1  # the compiled kernels' model switch
+        self.encoder_offset = float(encoder_offset)
+        self.code = MOTION_MODELS.index(name)  # the compiled kernels' model switch
 
     def predict(self, pose: np.ndarray, u0, u1, dt: float) -> np.ndarray:
         if self.name == "bicycle":
             return bicycle_predict(pose, u0, u1, self.wheelbase, dt)
+        if self.name == "ackermann":
+            return ackermann_predict(pose, u0, u1, self.wheelbase, self.encoder_offset, dt)
         return unicycle_predict(pose, u0, u1, dt)
 
     def jacobians(self, pose: np.ndarray, u0: float, u1: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
         if self.name == "bicycle":
             return bicycle_jacobians(pose, u0, u1, self.wheelbase, dt)
+        if self.name == "ackermann":
+            return ackermann_jacobians(pose, u0, u1, self.wheelbase, self.encoder_offset, dt)
         return unicycle_jacobians(pose, u0, u1, dt)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from swarmslam.common import kernels as K
-from swarmslam.common.models import bicycle_predict, unicycle_predict, wrap, wrap_scalar
+from swarmslam.common.models import ackermann_predict, bicycle_predict, unicycle_predict, wrap, wrap_scalar
 
 EDGES = [0.0, -0.0, np.pi, -np.pi, 2 * np.pi, -2 * np.pi, 3 * np.pi, 1e-300, -1e-300, np.nan, np.inf, -np.inf]
 
@@ -22,7 +22,7 @@ def test_wrap_kernel_and_scalar_equal_numpy_wrap_bit_for_bit():
     assert np.array_equal(np.array([wrap_scalar(float(x)) for x in a[finite]]).view(np.int64), want[finite])
 
 
-@pytest.mark.parametrize("model", [0, 1])
+@pytest.mark.parametrize("model", [0, 1, 2])
 def test_predict_kernels_match_the_numpy_motion_models(model):
     rng = np.random.default_rng(1)
     poses = rng.normal(0, 5, (200, 3))
@@ -33,9 +33,11 @@ def test_predict_kernels_match_the_numpy_motion_models(model):
     noisy = u + normals @ chol.T
     if model == 0:
         want = bicycle_predict(poses, noisy[:, 0], noisy[:, 1], 4.0, 0.025)
-    else:
+    elif model == 1:
         want = unicycle_predict(poses, noisy[:, 0], noisy[:, 1], 0.025)
-    got = K.predict_noisy(poses, u[0], u[1], normals, chol, model, 4.0, 0.025)
+    else:
+        want = ackermann_predict(poses, noisy[:, 0], noisy[:, 1], 4.0, 0.76, 0.025)
+    got = K.predict_noisy(poses, u[0], u[1], normals, chol, model, 4.0, 0.025, 0.76)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
@@ -53,19 +55,19 @@ def test_pose_moments_match_the_weighted_circular_mean_and_covariance():
     assert np.array_equal(cov, cov.T)
 
 
-@pytest.mark.parametrize("model", ["bicycle", "unicycle"])
+@pytest.mark.parametrize("model", ["bicycle", "unicycle", "ackermann"])
 def test_covariance_prediction_matches_the_numpy_jacobians(model):
     from swarmslam.common.models import MotionModel
 
     rng = np.random.default_rng(3)
-    mm = MotionModel(model, 4.0)
+    mm = MotionModel(model, 4.0, 0.76 if model == "ackermann" else 0.0)
     poses = rng.normal(0, 5, (50, 3))
     a = rng.normal(size=(50, 3, 3))
     pv = a @ np.swapaxes(a, -1, -2) * 1e-3
     q = np.array([[0.09, 0.0], [0.0, 0.0027]])
     gv, gu = mm.jacobians(poses, 3.0, 0.2, 0.025)
     want = gv @ pv @ np.swapaxes(gv, -1, -2) + gu @ q @ np.swapaxes(gu, -1, -2)
-    got_poses, got_pv = K.predict_with_covariance(poses, pv, 3.0, 0.2, q, mm.code, 4.0, 0.025)
+    got_poses, got_pv = K.predict_with_covariance(poses, pv, 3.0, 0.2, q, mm.code, 4.0, 0.025, mm.encoder_offset)
     np.testing.assert_allclose(got_pv, want, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(got_poses, mm.predict(poses, 3.0, 0.2, 0.025), rtol=0, atol=1e-12)
 

@@ -3,17 +3,23 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarmslam.common.models import (
+    ackermann_jacobians,
+    ackermann_predict,
     bicycle_jacobians,
     bicycle_predict,
     inverse_observe,
     observe,
     observe_jacobians,
+    sensor_jacobian,
+    sensor_poses,
     unicycle_jacobians,
     unicycle_predict,
+    vehicle_poses,
     wrap,
 )
 
@@ -57,6 +63,30 @@ def test_motion_jacobians_match_finite_differences():
     gv, gu = unicycle_jacobians(pose, 0.3, 0.1, 0.015)
     np.testing.assert_allclose(gv, _num_jac(lambda p: unicycle_predict(p, 0.3, 0.1, 0.015), pose), atol=1e-7)
     np.testing.assert_allclose(gu, _num_jac(lambda u: unicycle_predict(pose, u[0], u[1], 0.015), [0.3, 0.1]), atol=1e-7)
+    gv, gu = ackermann_jacobians(pose, 3.0, 0.3, 2.83, 0.76, 0.025)
+    f = lambda p: ackermann_predict(p, 3.0, 0.3, 2.83, 0.76, 0.025)  # noqa: E731
+    np.testing.assert_allclose(gv, _num_jac(f, pose), atol=1e-7)
+    g = lambda u: ackermann_predict(pose, u[0], u[1], 2.83, 0.76, 0.025)  # noqa: E731
+    np.testing.assert_allclose(gu, _num_jac(g, [3.0, 0.3]), atol=1e-7)
+
+
+def test_ackermann_centre_speed_and_sensor_mount():
+    """The encoder wheel H left of the axle centre turns slower in a left turn: the centre moves at
+    v / (1 - tan(α) H / L); a sensor mounted at (a, b) maps back and forth exactly."""
+    p = ackermann_predict(np.zeros(3), 2.0, 0.2, 2.83, 0.76, 1.0)
+    assert p[0] == pytest.approx(2.0 / (1 - np.tan(0.2) * 0.76 / 2.83))
+    poses = np.array([[1.0, 2.0, 0.3], [-4.0, 0.5, -2.9]])
+    off = np.array([3.78, 0.5])
+    s = sensor_poses(poses, off)
+    assert s[0, :2] == pytest.approx(
+        [1.0 + 3.78 * np.cos(0.3) - 0.5 * np.sin(0.3), 2.0 + 3.78 * np.sin(0.3) + 0.5 * np.cos(0.3)]
+    )
+    np.testing.assert_allclose(vehicle_poses(s, off), poses, atol=1e-12)
+    j = sensor_jacobian(poses, off)
+    np.testing.assert_allclose(j[0], _num_jac(lambda q: sensor_poses(q[None], off)[0], poses[0]), atol=1e-7)
+    np.testing.assert_allclose(
+        j @ sensor_jacobian(poses, off, inverse=True), np.broadcast_to(np.eye(3), (2, 3, 3)), atol=1e-12
+    )
 
 
 def test_inverse_observe_inverts_observe_and_maps_covariance():

@@ -20,6 +20,7 @@ import numpy as np
 
 from swarmslam.common.association import ML
 from swarmslam.common.config import RunConfig
+from swarmslam.common.models import sensor_poses
 from swarmslam.common.node import InputError, Output
 from swarmslam.services.evaluator.association_eval import AssociationScorer, match_map
 from swarmslam.services.evaluator.step import (
@@ -72,6 +73,8 @@ class EvaluatorNode:
         self.final_chunks: dict[int, dict[str, Any]] = {}
         self.final_count: int | None = None
         self.landmarks_now = 0
+        self.truth_point: np.ndarray | None = None
+        self.truth_heading = True
 
     @property
     def finished(self) -> bool:
@@ -83,6 +86,8 @@ class EvaluatorNode:
             self.map_errors = MapErrorTracker(self.truth_map)
             r = msg.get("r_true")
             self.r_true = None if r is None else [float(np.sqrt(r[0, 0])), float(np.degrees(np.sqrt(r[1, 1])))]
+            self.truth_point = msg.get("truth_point")  # the truth is of this point of the vehicle (GPS antenna)
+            self.truth_heading = msg.get("truth_heading") is not False
         elif topic == "truth":
             valid = msg.get("valid")
             self.truth_flagged = self.truth_flagged or valid is not None
@@ -120,16 +125,18 @@ class EvaluatorNode:
             if t is None:
                 self._skip_step(p)
                 continue
-            pos, head = pose_errors(p["mean"], t)
-            best, _ = pose_errors(p["best"], t)
+            pos, head = pose_errors(self._scored(p["mean"]), t)
+            best, _ = pose_errors(self._scored(p["best"]), t)
+            if not self.truth_heading:
+                head = 0.0  # not scored: the summary reports no heading figures
             self.acc.add(pos, head, best)
             if self.truth_flagged:
-                self.path.append((p["mean"], t))
+                self.path.append((self._scored(p["mean"]), t))
             self.last_t = p["t"]
             self.next_step += 1
             if p["scans"] > self.scans_posed:  # the first pose after a scan is the scan's estimate
                 self.scans_posed = p["scans"]
-                value = nees(p["mean"], p["cov"], t)
+                value = nees(p["mean"], p["cov"], t) if self.truth_heading and self.truth_point is None else None
                 self.acc.add_nees(value)
                 self.scan_pose[p["scans"] - 1] = {"pos": pos, "head": head, "best": best, "nees": value}
         while self.next_scan in self.maps and self.next_scan in self.scan_pose:
@@ -147,6 +154,11 @@ class EvaluatorNode:
             self.done = True
             out.append(("summary", {"summary": self.summary()}))
         return out
+
+    def _scored(self, pose: np.ndarray) -> np.ndarray:
+        """The pose of the point the truth refers to: the vehicle's, or the truth point's (e.g. a GPS
+        antenna mounted off the pose)."""
+        return pose if self.truth_point is None else sensor_poses(pose, self.truth_point)
 
     def _skip_step(self, p: dict[str, Any]) -> None:
         """A step without valid truth: not scored; a scan at it gets no metrics."""
@@ -193,7 +205,7 @@ class EvaluatorNode:
             "step": m["step"],
             "t": m["t"],
             "pos_err": None if sp is None else sp["pos"],
-            "head_err_deg": None if sp is None else float(np.degrees(sp["head"])),
+            "head_err_deg": None if sp is None or not self.truth_heading else float(np.degrees(sp["head"])),
             "best_pos_err": None if sp is None else sp["best"],
             "nees": None if sp is None else sp["nees"],
             "map_rmse": None if self.ml else self.map_errors.rmse(),
@@ -239,6 +251,9 @@ class EvaluatorNode:
         }
         if fc.gate_probability is not None:
             out["gated_measurements"] = self.gated
+        if not self.truth_heading:  # GPS-like truth: positions only
+            out["rmse_heading_deg"] = out["final_heading_error_deg"] = None
+            out["truth_heading"] = False
         if self.ml:
             out.update(self._ml_summary())
         if self.truth_flagged:
@@ -246,6 +261,8 @@ class EvaluatorNode:
             est = np.array([e for e, _ in self.path]).reshape(-1, 3)
             true = np.array([t for _, t in self.path]).reshape(-1, 3)
             out.update(aligned_errors(self.map_est, self.truth_map, est, true) or {})
+            if not self.truth_heading and "aligned_rmse_heading_deg" in out:
+                out["aligned_rmse_heading_deg"] = None
         return out
 
     def _ml_summary(self) -> dict[str, Any]:

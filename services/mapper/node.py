@@ -25,7 +25,7 @@ from swarmslam.common import state as saved
 from swarmslam.common.association import ML, known_only
 from swarmslam.common.config import RunConfig
 from swarmslam.common.messages import MAP_CHUNK, keyframe_topic
-from swarmslam.common.models import gate_threshold
+from swarmslam.common.models import gate_threshold, sensor_poses
 from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
 from swarmslam.services.mapper.adapt_r import make_adapter
 from swarmslam.services.mapper.associated_maps import AssociatedMaps, Prior
@@ -60,6 +60,7 @@ class MapperNode:
         self.prior: Prior | None = None
         self.best = 0
         self.final_sent = False
+        self.sensor_offset: np.ndarray | None = None  # the sensor's mount (world message); None: at the pose
 
     @property
     def finished(self) -> bool:
@@ -71,6 +72,8 @@ class MapperNode:
                 self.maps = LandmarkMaps(self.cfg.filter.particles)
                 if self.cfg.filter.known_map:
                     self.maps.add_known(msg["ids"], msg["landmarks"])
+                off = msg.get("sensor_offset")
+                self.sensor_offset = None if off is None or not np.any(off != 0.0) else off
                 if self.ml:
                     self.amaps = AssociatedMaps(self.cfg.filter.particles)
                     self.last_poses = np.tile(msg["start_pose"], (self.cfg.filter.particles, 1))
@@ -142,7 +145,8 @@ class MapperNode:
 
     # -- unknown association ------------------------------------------------------------------
     def _prior_radius(self) -> float:
-        return self.cfg.scenario.max_range + self.cfg.filter.prior_margin_m
+        mount = 0.0 if self.sensor_offset is None else float(np.hypot(*self.sensor_offset))
+        return self.cfg.scenario.max_range + mount + self.cfg.filter.prior_margin_m
 
     def _ml_prior(self, scan: dict[str, Any]) -> dict[str, Any]:
         """Every particle's landmarks near its pose after the last scan (max range plus a margin)."""
@@ -175,7 +179,7 @@ class MapperNode:
             applied = amaps.apply(
                 prior,
                 assoc,
-                poses,
+                sensor_poses(poses, self.sensor_offset),
                 scan["z"],
                 r,
                 scan["scan"],
@@ -272,10 +276,11 @@ class MapperNode:
         r = self.adapter.r.copy()
         known, new = maps.split(scan["ids"])
         w = fm.exp(p["logw"])
+        sensor = sensor_poses(p["poses"], self.sensor_offset)
         stats: dict[str, Any] = {"reobserved": int(len(known)), "new": int(len(new)), "landmarks": maps.size}
         if len(known):
             kid = scan["ids"][known]
-            upd = maps.update(kid, p["poses"], scan["z"][known], r, self.gate)
+            upd = maps.update(kid, sensor, scan["z"][known], r, self.gate)
             if upd.fused is not None:
                 stats.update(gate_counts(upd, w))
             set_context = getattr(self.adapter, "set_context", None)
@@ -287,7 +292,7 @@ class MapperNode:
             _, astats = self.adapter.update(upd, w)
             stats.update(astats)
         if len(new):
-            maps.add_observed(scan["ids"][new], p["poses"], scan["z"][new], r)
+            maps.add_observed(scan["ids"][new], sensor, scan["z"][new], r)
         stats["landmarks"] = maps.size
         ids = scan["ids"]
         mean, cov = maps.estimate(ids, w) if len(ids) else (np.zeros((0, 2)), np.zeros((0, 2, 2)))

@@ -23,7 +23,7 @@ from swarmslam.common import state as saved
 from swarmslam.common.association import ML, NEW, REJECTED, known_only
 from swarmslam.common.config import RunConfig
 from swarmslam.common.messages import keyframe_topic
-from swarmslam.common.models import MotionModel
+from swarmslam.common.models import MOTION_MODELS, MotionModel
 from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
 from swarmslam.services.pose_filter.likelihood import ScanObservation
 from swarmslam.services.pose_filter.step import PoseFilter, pose_estimate
@@ -53,10 +53,17 @@ class PoseFilterNode:
     def handle(self, topic: str, msg: dict[str, Any]) -> list[Output]:
         if topic == "world":
             if self.pf is None:
-                if msg["motion_model"] not in ("bicycle", "unicycle") or msg["wheelbase"] <= 0:
+                if msg["motion_model"] not in MOTION_MODELS or msg["wheelbase"] <= 0:
                     raise InputError(f"world names an unknown motion model {msg['motion_model']!r} or a bad wheelbase")
-                motion = MotionModel(msg["motion_model"], msg["wheelbase"])
-                self.pf = PoseFilter(self.cfg.filter, self.cfg.scenario, self.cfg.seed, msg["start_pose"], motion)
+                motion = MotionModel(msg["motion_model"], msg["wheelbase"], msg.get("encoder_offset") or 0.0)
+                self.pf = PoseFilter(
+                    self.cfg.filter,
+                    self.cfg.scenario,
+                    self.cfg.seed,
+                    msg["start_pose"],
+                    motion,
+                    msg.get("sensor_offset"),
+                )
         elif topic == "control":
             _accept(self.controls, msg["step"], self.next_step, "control for step")
             self.controls[msg["step"]] = msg

@@ -18,7 +18,7 @@ from swarmslam.common import fmath as fm
 from swarmslam.common import kernels as K
 from swarmslam.common.association import log_p0
 from swarmslam.common.config import FilterConfig, Scenario
-from swarmslam.common.models import MotionModel, gate_threshold, wrap
+from swarmslam.common.models import MotionModel, gate_threshold, sensor_jacobian, sensor_poses, vehicle_poses, wrap
 from swarmslam.common.rng import POSE_PREDICT, POSE_RESAMPLE, POSE_SCAN, step_rng
 from swarmslam.services.pose_filter import weights as W
 from swarmslam.services.pose_filter.likelihood import ScanObservation, sample_gauss3
@@ -41,7 +41,15 @@ class ScanResult:
 class PoseFilter:
     """Particles over the vehicle pose, advanced by controls and corrected by scans."""
 
-    def __init__(self, fcfg: FilterConfig, scenario: Scenario, seed: int, start_pose: np.ndarray, motion: MotionModel):
+    def __init__(
+        self,
+        fcfg: FilterConfig,
+        scenario: Scenario,
+        seed: int,
+        start_pose: np.ndarray,
+        motion: MotionModel,
+        sensor_offset: np.ndarray | None = None,
+    ):
         m = fcfg.particles
         self.cfg = fcfg
         self.seed = int(seed)
@@ -61,6 +69,10 @@ class PoseFilter:
         self.resampler = RESAMPLERS["systematic"]
         self.scans = 0
         self._interval_rng: np.random.Generator | None = None
+        # the sensor's mount in the vehicle frame (None: at the pose): observations are taken from
+        # the sensor's pose, so samplers work on sensor poses and the results map back exactly
+        off = None if sensor_offset is None else np.asarray(sensor_offset, dtype=np.float64)
+        self.sensor_offset = None if off is None or not np.any(off != 0.0) else off
         self.logp0 = log_p0(scenario.r_filter(), fcfg.association_probability)
         self.assoc_d2 = -2.0 * math.log1p(-fcfg.association_probability)
         self.new_d2 = -2.0 * math.log1p(-fcfg.new_landmark_probability)
@@ -83,12 +95,12 @@ class PoseFilter:
         """
         c = np.ascontiguousarray
         m, n = len(self.poses), len(z)
-        pv = self.pv if self.with_cov else np.zeros((m, 3, 3))
+        poses, pv = self._to_sensor(self.poses, self.pv if self.with_cov else np.zeros((m, 3, 3)))
         if self.cfg.association_pose_spread:  # the particle set's spread: how far the map may be off
-            _, spread = K.pose_moments(self.poses, W.weights(self.logw))
+            _, spread = K.pose_moments(poses, W.weights(self.logw))
             pv = pv + spread
         col, _ = K.associate(
-            c(self.poses), c(z, dtype=np.float64), c(mean), c(cov), c(labels >= 0), c(r), c(pv), self.assoc_d2, self.new_d2
+            c(poses), c(z, dtype=np.float64), c(mean), c(cov), c(labels >= 0), c(r), c(pv), self.assoc_d2, self.new_d2
         )
         used = col >= 0
         rows = np.arange(m)[:, None]
@@ -117,14 +129,30 @@ class PoseFilter:
         q, q_chol = self._control_noise(u, dt)
         if self.with_cov:
             self.poses, self.pv = K.predict_with_covariance(
-                self.poses, self.pv, float(u[0]), float(u[1]), q, self.motion.code, self.motion.wheelbase, float(dt)
+                self.poses,
+                self.pv,
+                float(u[0]),
+                float(u[1]),
+                q,
+                self.motion.code,
+                self.motion.wheelbase,
+                float(dt),
+                self.motion.encoder_offset,
             )
             return
         if self._interval_rng is None:  # one generator per interval between scans, seeded by its index
             self._interval_rng = step_rng(self.seed, POSE_PREDICT, self.scans)
         normals = self._interval_rng.standard_normal((len(self.poses), 2))
         self.poses = K.predict_noisy(
-            self.poses, float(u[0]), float(u[1]), normals, q_chol, self.motion.code, self.motion.wheelbase, float(dt)
+            self.poses,
+            float(u[0]),
+            float(u[1]),
+            normals,
+            q_chol,
+            self.motion.code,
+            self.motion.wheelbase,
+            float(dt),
+            self.motion.encoder_offset,
         )
 
     def _control_noise(self, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -151,8 +179,9 @@ class PoseFilter:
         neff_before = W.neff(self.logw)
         stats: dict[str, Any] = {"reobserved": obs.k, "new": n_new}
         if obs.k > 0:
-            res = self.sampler(self.poses, self.pv, obs, self.cfg, rng)
-            self.poses, self.pv = res.poses, res.pv
+            poses, pv = self._to_sensor(self.poses, self.pv)
+            res = self.sampler(poses, pv, obs, self.cfg, rng)
+            self.poses, self.pv = self._to_vehicle(res.poses, res.pv)
             self.logw = W.normalise(self.logw + res.dlogw)
             stats.update(res.stats)
         elif self.with_cov and n_new > 0:  # only new landmarks: draw from the motion prior (Bailey)
@@ -174,6 +203,20 @@ class PoseFilter:
         self.scans += 1
         self._interval_rng = None
         return ScanResult(poses, logw, anc, bool(resampled), neff, stats)
+
+    def _to_sensor(self, poses: np.ndarray, pv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vehicle poses and motion covariances as the sensor's (J Pv Jᵀ); unchanged without a mount."""
+        if self.sensor_offset is None:
+            return poses, pv
+        j = sensor_jacobian(poses, self.sensor_offset)
+        return sensor_poses(poses, self.sensor_offset), fm.matmul(fm.matmul(j, pv), np.swapaxes(j, -1, -2))
+
+    def _to_vehicle(self, poses: np.ndarray, pv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The inverse of ``_to_sensor``."""
+        if self.sensor_offset is None:
+            return poses, pv
+        j = sensor_jacobian(poses, self.sensor_offset, inverse=True)
+        return vehicle_poses(poses, self.sensor_offset), fm.matmul(fm.matmul(j, pv), np.swapaxes(j, -1, -2))
 
     # -- estimate -----------------------------------------------------------------------------
     def estimate(self, poses: np.ndarray | None = None, logw: np.ndarray | None = None) -> dict[str, Any]:
