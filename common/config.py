@@ -56,6 +56,9 @@ class Scenario:
     # adds Poisson(clutter_rate) false detections, uniform over the sensor's field, with id -1.
     detection_probability: float = 1.0
     clutter_rate: float = 0.0
+    # The sensor's mount in the vehicle frame (m ahead, m left); the simulator observes from there.
+    sensor_ahead: float = 0.0
+    sensor_left: float = 0.0
 
     def q_true(self) -> np.ndarray:
         """Control noise covariance of the simulator (V, steer)."""

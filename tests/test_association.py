@@ -232,3 +232,14 @@ def test_clutter_is_rejected_or_removed_and_same_seed_same_bytes():
     s = runs[0][0]
     assert s["association_clutter_new"] > 100  # the simulator made clutter and the filter saw it
     assert s["landmarks_matched"] == 9 and s["landmarks_spurious"] <= 1  # clutter did not stay in the map
+
+
+def test_a_sensor_mounted_off_the_pose_is_modelled():
+    """The simulator observes from a sensor 3 m ahead and 0.5 m left; the filter, told the mount by the
+    world message, tracks as well as with the sensor at the pose."""
+    at_pose = run_offline(ml_config("fastslam1"))
+    cfg = ml_config("fastslam1")
+    mounted = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, sensor_ahead=3.0, sensor_left=0.5))
+    s = run_offline(mounted)
+    assert s["landmarks_matched"] == 9 and s["final_map_duplicates"] == 0
+    assert s["rmse_position_m"] < 1.5 * at_pose["rmse_position_m"] + 0.2

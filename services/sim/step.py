@@ -15,6 +15,7 @@ import numpy as np
 
 from swarmslam.common import fmath as fm
 from swarmslam.common.config import Scenario
+from swarmslam.common.models import sensor_poses
 from swarmslam.common.rng import SIM_CONTROL, SIM_DETECTION, SIM_SCAN, step_rng
 from swarmslam.common.world import World
 
@@ -99,6 +100,8 @@ class Simulator:
         self.state = SimState(loops_left=scenario.loops)
         self.sq = np.sqrt(np.diag(scenario.q_true()))
         self.sr = np.sqrt(np.diag(scenario.r_true()))
+        mount = (scenario.sensor_ahead, scenario.sensor_left)
+        self.mount = None if mount == (0.0, 0.0) else np.array(mount, dtype=np.float64)
 
     def world_message(self) -> dict[str, Any]:
         w, sc = self.world, self.sc
@@ -111,6 +114,7 @@ class Simulator:
             "motion_model": sc.motion_model,
             "wheelbase": float(sc.wheelbase),
             "r_true": sc.r_true(),
+            **({"sensor_offset": self.mount} if self.mount is not None else {}),
         }
 
     def step(self) -> list[Output]:
@@ -171,6 +175,7 @@ class Simulator:
 
     def _scan(self, pose: np.ndarray, t: float) -> dict[str, Any]:
         st, sc, w = self.state, self.sc, self.world
+        pose = sensor_poses(pose, self.mount)  # the sensor sees from its mount
         idx = visible(pose, w.landmarks, sc.max_range, sc.fov_deg)
         lm = w.landmarks[idx]
         dx, dy = lm[:, 0] - pose[0], lm[:, 1] - pose[1]
