@@ -1,13 +1,25 @@
-"""Zenoh transport: sessions, lossless publishers, FIFO inboxes and liveliness (docs/architecture.md, "Delivery policy").
+"""Zenoh transport: sessions, lossless and best-effort publishers, bounded inboxes, liveliness and
+route probes (docs/architecture.md, "Delivery policy" and "Start handshake and flow control").
 
 - Sessions: multicast scouting off; endpoints on loopback unless the user gives others.
-- Publishers: RELIABLE with CongestionControl.BLOCK (Zenoh's default DROP loses messages in
-  bursts). A blocked publisher waits up to ``BLOCK_WAIT_US`` before Zenoh closes the link.
-- Subscribers: callbacks that push (topic, bytes) into one bounded FIFO queue per service, so a
-  slow consumer back-pressures the publisher instead of dropping; ``lossy=True`` (the monitor)
-  drops the oldest instead and can never stall the pipeline.
-- Keys: ``swarmslam/<run>/<topic>``; service status under ``swarmslam/<run>/status/<service>``;
-  liveliness tokens ``swarmslam/<run>/alive/<service>``.
+- Publishers: every topic on ``swarmslam/<run>/<topic>`` RELIABLE with CongestionControl.BLOCK
+  (Zenoh's default DROP loses messages in bursts): a lossless consumer that does not drain
+  back-pressures them. A blocked publisher waits up to ``BLOCK_WAIT_US`` before Zenoh closes
+  the link (the lease closes a frozen peer's link first). Each topic also has a best-effort copy
+  on ``swarmslam/<run>/@live/<topic>``, published with CongestionControl.DROP and only while a
+  subscriber matches it: congestion control is per publisher, so a frozen best-effort consumer
+  (the monitor) fills only the queues of these DROP publishers and can never stall the run.
+  ``@live`` is a verbatim chunk: the recorder's ``**`` never matches it.
+- Subscribers: callbacks only push (topic, bytes) into the service's :class:`Inbox`, bounded by
+  bytes. A lossless inbox blocks its callback when full, which stops Zenoh reading that link and
+  back-pressures the publishers; a lossy one (``lossy=True``: the monitor, reading the ``@live``
+  copies) drops its oldest and counts them.
+- Keys: service status under ``swarmslam/<run>/status/<service>``; liveliness tokens
+  ``swarmslam/<run>/alive/<service>``.
+- Route probes (``@handshake``): a sample with a probe attachment never reaches the inbox; the
+  receiving bus records it and acknowledges it. :meth:`Bus.probe` repeats probes until the named
+  consumers acknowledge them, :meth:`Bus.await_routes` asks publishers to probe until this bus
+  sees them: waits on the data path itself instead of a guessed settling time.
 - Queries (request/response, e.g. the recorder's history for a resumed service): a queryable with
   a FIFO handler that its owner polls from its own loop, and ``query`` that collects every reply
   (consolidation off, so replies on the same key are all kept).
@@ -19,17 +31,31 @@ import contextlib
 import json
 import logging
 import queue
+import secrets
 import threading
-from collections.abc import Callable, Iterable
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable, Collection, Iterable
 from typing import Any
 
 import zenoh
 
+from swarmslam.common import codec
+
 log = logging.getLogger("swarmslam.bus")
 
 PREFIX = "swarmslam"
+LIVE = "@live"  # best-effort copies of every topic: swarmslam/<run>/@live/<topic>
+HANDSHAKE = "@handshake"  # route probes' acknowledgements and requests
+PROBE = b"swarmslam-probe:"  # attachment of a probe sample: the prefix, then the probe's nonce
 BLOCK_WAIT_US = 120_000_000
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+LOSSLESS_INBOX_BYTES = 8 * 1024 * 1024
+"""A lossless inbox's bound: several scans of the largest messages (map priors at 1,000 particles)."""
+LOSSY_INBOX_BYTES = 8 * 1024 * 1024
+LOSSY_INBOX_ITEMS = 2_000  # a viewer wants the newest messages: a backlog older than this is dropped
+BLOCKED_S = 0.01  # a put that takes longer than this was held back by a full queue
+PROBE_EVERY_S = 0.1
 
 
 def key(run_id: str, topic: str) -> str:
@@ -56,8 +82,98 @@ def make_config(
     return conf
 
 
+class Inbox:
+    """A FIFO of ``(topic, bytes)`` bounded by the bytes it holds (and, lossy, by a count).
+
+    Lossless, ``put`` waits while the inbox is full (one message always fits into an empty one,
+    however large): the caller is a Zenoh callback, so waiting back-pressures the link. Lossy,
+    ``put`` never waits: it drops the oldest messages until the new one fits, counting them in
+    ``dropped``. ``get``/``get_nowait``/``qsize``/``empty`` are those of ``queue.Queue``.
+    """
+
+    def __init__(self, max_bytes: int, lossy: bool = False, max_items: int | None = None) -> None:
+        self.max_bytes = max_bytes
+        self.max_items = max_items
+        self.lossy = lossy
+        self.dropped = 0
+        self.nbytes = 0
+        self.peak_bytes = 0
+        self._items: deque[tuple[str, bytes]] = deque()
+        self._cond = threading.Condition()
+        self._closed = False
+
+    def _full(self, extra: int) -> bool:
+        if not self._items:
+            return False
+        too_many = self.max_items is not None and len(self._items) >= self.max_items
+        return too_many or self.nbytes + extra > self.max_bytes
+
+    def put(self, item: tuple[str, bytes]) -> None:
+        n = len(item[1])
+        with self._cond:
+            if self.lossy:
+                while self._full(n):
+                    self.nbytes -= len(self._items.popleft()[1])
+                    self.dropped += 1
+            else:
+                while self._full(n) and not self._closed:
+                    self._cond.wait(0.5)
+                if self._closed:
+                    return
+            self._items.append(item)
+            self.nbytes += n
+            self.peak_bytes = max(self.peak_bytes, self.nbytes)
+            self._cond.notify_all()
+
+    def get(self, block: bool = True, timeout: float | None = None) -> tuple[str, bytes]:
+        with self._cond:
+            if block and not self._items:
+                self._cond.wait_for(lambda: bool(self._items), timeout)
+            if not self._items:
+                raise queue.Empty
+            item = self._items.popleft()
+            self.nbytes -= len(item[1])
+            self._cond.notify_all()
+            return item
+
+    def get_nowait(self) -> tuple[str, bytes]:
+        return self.get(block=False)
+
+    def qsize(self) -> int:
+        return len(self._items)
+
+    def empty(self) -> bool:
+        return not self._items
+
+    def close(self) -> None:
+        """Release a callback waiting on a full inbox (its message is discarded): the bus is closing."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+class _LivePublisher:
+    """The DROP copy of one topic on ``@live/<topic>``, published only while a subscriber matches it."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str) -> None:
+        self.pub = session.declare_publisher(key_expr, congestion_control=zenoh.CongestionControl.DROP)
+        self.matching = bool(self.pub.matching_status.matching)
+        self.listener = self.pub.declare_matching_listener(self._on_matching)
+
+    def _on_matching(self, status: Any) -> None:
+        self.matching = bool(status.matching)
+
+    def put(self, data: bytes) -> None:
+        if self.matching:
+            self.pub.put(data)
+
+
 class Bus:
-    """One service's Zenoh session with its publishers, its inbox and its liveliness token."""
+    """One service's Zenoh session with its publishers, its inbox and its liveliness token.
+
+    ``lossy=True`` makes a best-effort consumer: it subscribes to the ``@live`` copies and its
+    inbox drops the oldest messages instead of back-pressuring anyone.
+    """
 
     def __init__(
         self,
@@ -65,25 +181,45 @@ class Bus:
         service: str,
         connect: Iterable[str] = (),
         listen: Iterable[str] = (),
-        inbox_size: int = 100_000,
+        inbox_bytes: int | None = None,
         lossy: bool = False,
         mode: str = "peer",
         extra: dict[str, Any] | None = None,
+        inbox_items: int | None = None,
     ) -> None:
         self.run_id = run_id
         self.service = service
         self.session = zenoh.open(make_config(connect, listen, mode, extra))
-        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=inbox_size)
+        if lossy:
+            size = LOSSY_INBOX_BYTES if inbox_bytes is None else inbox_bytes
+            self.inbox = Inbox(size, lossy=True, max_items=LOSSY_INBOX_ITEMS if inbox_items is None else inbox_items)
+        else:
+            self.inbox = Inbox(LOSSLESS_INBOX_BYTES if inbox_bytes is None else inbox_bytes, max_items=inbox_items)
         self.lossy = lossy
-        self.dropped = 0
+        self.blocked_s = 0.0  # time spent in puts held back by a full queue (back-pressure)
+        self.blocked_max_s = 0.0
+        self.blocked_puts = 0
         self._publishers: dict[str, Any] = {}
+        self._live: dict[str, _LivePublisher] = {}
         self._subscribers: list[Any] = []
         self._tokens: list[Any] = []
-        self._lock = threading.Lock()
         self._prefix = f"{PREFIX}/{run_id}/"
+        self._live_prefix = f"{self._prefix}{LIVE}/"
+        self._probes: OrderedDict[str, set[str]] = OrderedDict()  # nonce -> topics a probe arrived on
+        self._probe_cond = threading.Condition()
+        self._subscribers.append(
+            self.session.declare_subscriber(key(run_id, f"{HANDSHAKE}/probe/{service}"), self._on_probe_request)
+        )
+
+    @property
+    def dropped(self) -> int:
+        """Messages a lossy inbox dropped to make room for newer ones."""
+        return self.inbox.dropped
 
     # -- publishing ---------------------------------------------------------------------------
     def publish(self, topic: str, data: bytes) -> None:
+        """Put ``data`` on ``topic`` (BLOCK: waits while a lossless consumer's queue is full), then
+        its best-effort copy (DROP) if a best-effort consumer listens."""
         pub = self._publishers.get(topic)
         if pub is None:
             pub = self.session.declare_publisher(
@@ -92,32 +228,124 @@ class Bus:
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._publishers[topic] = pub
+            self._live[topic] = _LivePublisher(self.session, key(self.run_id, f"{LIVE}/{topic}"))
+        t0 = time.monotonic()
         pub.put(data)
+        took = time.monotonic() - t0
+        if took > BLOCKED_S:
+            self.blocked_s += took
+            self.blocked_puts += 1
+            self.blocked_max_s = max(self.blocked_max_s, took)
+        self._live[topic].put(data)
 
     # -- subscribing --------------------------------------------------------------------------
     def subscribe(self, topics: Iterable[str]) -> None:
-        """Deliver every sample on ``topics`` (a trailing ``/**`` allowed) into ``inbox``."""
+        """Deliver every sample on ``topics`` (a trailing ``/**`` allowed) into ``inbox``; a lossy bus
+        subscribes to their best-effort copies."""
         for topic in topics:
-            sub = self.session.declare_subscriber(key(self.run_id, topic), self._on_sample)
+            name = f"{LIVE}/{topic}" if self.lossy else topic
+            sub = self.session.declare_subscriber(key(self.run_id, name), self._on_sample)
             self._subscribers.append(sub)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        topic = str(sample.key_expr)[len(self._prefix) :]
-        item = (topic, sample.payload.to_bytes())
-        if not self.lossy:
-            self.inbox.put(item)  # blocks when full: back-pressure to the publisher (BLOCK)
+        name = str(sample.key_expr)
+        topic = name[len(self._live_prefix) :] if name.startswith(self._live_prefix) else name[len(self._prefix) :]
+        att = sample.attachment
+        if att is not None:
+            tag = att.to_bytes()
+            if tag.startswith(PROBE):
+                self._on_probe(topic, tag[len(PROBE) :].decode(errors="replace"))
+                return
+        self.inbox.put((topic, sample.payload.to_bytes()))
+
+    # -- route probes -------------------------------------------------------------------------
+    def _on_probe(self, topic: str, nonce: str) -> None:
+        with self._probe_cond:
+            self._probes.setdefault(nonce, set()).add(topic)
+            while len(self._probes) > 64:
+                self._probes.popitem(last=False)
+            self._probe_cond.notify_all()
+        with contextlib.suppress(Exception):  # the prober asks again until it hears back
+            self.session.put(
+                key(self.run_id, f"{HANDSHAKE}/ack/{nonce}"),
+                f"{self.service}\n{topic}".encode(),
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+
+    def _on_probe_request(self, sample: zenoh.Sample) -> None:
+        try:
+            req = codec.unpack(sample.payload.to_bytes())
+            nonce, topics, live = str(req["nonce"]), [str(t) for t in req["topics"]], bool(req.get("live"))
+        except (codec.DecodeError, KeyError, TypeError) as exc:
+            log.warning("%s: ignoring a bad probe request: %s", self.service, exc)
             return
-        with self._lock:
-            while True:
-                try:
-                    self.inbox.put_nowait(item)
-                    return
-                except queue.Full:
-                    try:
-                        self.inbox.get_nowait()
-                        self.dropped += 1
-                    except queue.Empty:
-                        pass
+        self._send_probes(topics, nonce, live)
+
+    def _send_probes(self, topics: Iterable[str], nonce: str, live: bool) -> None:
+        tag = PROBE + nonce.encode()
+        for t in topics:
+            name = f"{LIVE}/{t}" if live else t
+            self.session.put(
+                key(self.run_id, name), b"", attachment=tag, congestion_control=zenoh.CongestionControl.DROP
+            )
+
+    def probe(
+        self, topics: Collection[str], want: dict[str, Collection[str]], timeout: float, live: bool = False
+    ) -> None:
+        """Probe ``topics`` until every service in ``want`` has acknowledged a probe on each of its
+        topics there: its subscriptions then reach this bus's publications. ``live`` probes the
+        best-effort copies instead. Raises TimeoutError naming what is missing after ``timeout``."""
+        need = {s: set(t) & set(topics) for s, t in want.items()}
+        need = {s: t for s, t in need.items() if t}
+        if not need:
+            return
+        nonce = secrets.token_hex(8)
+        heard: dict[str, set[str]] = {}
+        cond = threading.Condition()
+
+        def on_ack(sample: zenoh.Sample) -> None:
+            service, _, topic = sample.payload.to_bytes().decode(errors="replace").partition("\n")
+            with cond:
+                heard.setdefault(service, set()).add(topic)
+                cond.notify_all()
+
+        def missing() -> dict[str, list[str]]:
+            return {s: sorted(t - heard.get(s, set())) for s, t in need.items() if t - heard.get(s, set())}
+
+        sub = self.session.declare_subscriber(key(self.run_id, f"{HANDSHAKE}/ack/{nonce}"), on_ack)
+        try:
+            deadline = time.monotonic() + timeout
+            with cond:
+                while missing():
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"{self.service}: no route after {timeout:g} s to {missing()}")
+                    self._send_probes(sorted(set().union(*need.values())), nonce, live)
+                    cond.wait(PROBE_EVERY_S)
+        finally:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+
+    def await_routes(self, sources: dict[str, Collection[str]], timeout: float) -> None:
+        """Ask each publisher in ``sources`` to probe its topics until a probe on each has arrived on
+        this bus's subscriptions: they then deliver to it. Raises TimeoutError after ``timeout``."""
+        want = {t for topics in sources.values() for t in topics}
+        if not want:
+            return
+        nonce = secrets.token_hex(8)
+        deadline = time.monotonic() + timeout
+        with self._probe_cond:
+            while want - self._probes.get(nonce, set()):
+                if time.monotonic() > deadline:
+                    left = sorted(want - self._probes.get(nonce, set()))
+                    raise TimeoutError(f"{self.service}: no delivery after {timeout:g} s on {left}")
+                for pub, topics in sources.items():
+                    req = codec.pack({"nonce": nonce, "topics": list(topics), "live": self.lossy})
+                    self.session.put(
+                        key(self.run_id, f"{HANDSHAKE}/probe/{pub}"),
+                        req,
+                        congestion_control=zenoh.CongestionControl.DROP,
+                    )
+                self._probe_cond.wait(PROBE_EVERY_S)
 
     # -- queries ------------------------------------------------------------------------------
     def declare_queryable(self, topic: str) -> Any:
@@ -157,8 +385,23 @@ class Bus:
             self.session.liveliness().declare_subscriber(key(self.run_id, "alive/*"), cb, history=True)
         )
 
+    def alive_services(self, timeout: float = 5.0) -> set[str]:
+        """The services whose liveliness tokens are present now (a liveliness query)."""
+        prefix = key(self.run_id, "alive/")
+        names = set()
+        for r in self.session.liveliness().get(key(self.run_id, "alive/*"), timeout=timeout):
+            if r.ok is not None:
+                names.add(str(r.ok.key_expr)[len(prefix) :])
+        return names
+
     def close(self) -> None:
+        """Undeclare everything and close the session. A peer frozen mid-run (SIGSTOP) can make
+        Zenoh's close time out; that is logged, never raised: the service's work is done."""
+        self.inbox.close()
         for entity in [*self._subscribers, *self._tokens]:
             with contextlib.suppress(Exception):  # closing is best-effort
                 entity.undeclare()
-        self.session.close()
+        try:
+            self.session.close()
+        except Exception as exc:  # zenoh.ZError: "close operation timed out"
+            log.warning("%s: closing the Zenoh session: %s", self.service, exc)

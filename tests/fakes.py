@@ -3,17 +3,26 @@
 from __future__ import annotations
 
 import queue
+from collections.abc import Callable
 
 
 class FakeBus:
-    """Bus stand-in: a scripted inbox, captured publications, no network."""
+    """Bus stand-in: a scripted inbox, captured publications, no network.
 
-    def __init__(self, items: list[tuple[str, bytes]]) -> None:
+    ``alive`` names the services whose liveliness tokens it reports (with history, as Zenoh does);
+    route probes succeed at once and are recorded in ``probes``.
+    """
+
+    def __init__(self, items: list[tuple[str, bytes]], alive: tuple[str, ...] = (), lossy: bool = False) -> None:
         self.run_id = "fake"
         self.inbox: queue.Queue = queue.Queue()
         for it in items:
             self.inbox.put(it)
         self.published: list[tuple[str, bytes]] = []
+        self.alive = set(alive)
+        self.lossy = lossy
+        self.dropped = 0
+        self.probes: list[tuple[str, ...]] = []
 
     def publish(self, topic: str, data: bytes) -> None:
         self.published.append((topic, data))
@@ -24,5 +33,21 @@ class FakeBus:
     def declare_alive(self, name=None) -> None:
         pass
 
-    def watch_alive(self, on_change) -> None:
+    def watch_alive(self, on_change: Callable[[str, bool], None]) -> None:
+        for name in sorted(self.alive):
+            on_change(name, True)
+
+    def alive_services(self, timeout: float = 5.0) -> set[str]:
+        return set(self.alive)
+
+    def probe(self, topics, want, timeout: float, live: bool = False) -> None:
+        self.probes.append(tuple(topics))
+
+    def await_routes(self, sources, timeout: float) -> None:
         pass
+
+    def statuses(self) -> list[dict]:
+        """Every status this bus published, decoded, in order."""
+        from swarmslam.common import messages
+
+        return [messages.decode("status", d) for t, d in self.published if t.startswith("status/")]

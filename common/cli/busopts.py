@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import json
 
 from swarmslam.common.bus import Bus
-
-LOSSLESS_INBOX = 100_000  # bounded by the simulator's window in practice; full means back-pressure
-LOSSY_INBOX = 2_000  # a viewer wants the newest messages: a backlog older than this is dropped
 
 
 def add_bus_options(p: argparse.ArgumentParser) -> None:
@@ -36,6 +34,13 @@ def add_bus_options(p: argparse.ArgumentParser) -> None:
         help="link lease: a peer that vanishes silently (a cut link) is declared gone after this long "
         "(Zenoh's default 10000)",
     )
+    g.add_argument(
+        "--zenoh",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="one Zenoh configuration entry, VALUE as JSON (repeatable), e.g. transport/link/tcp/so_sndbuf=65536",
+    )
 
     add_tls_options(g)
 
@@ -52,7 +57,7 @@ def add_tls_options(g) -> None:
 
 def bus_extra(args: argparse.Namespace) -> dict:
     """Zenoh config entries from the lease and TLS options (paths only: key material stays in files)."""
-    extra: dict = {}
+    extra: dict = zenoh_entries(getattr(args, "zenoh", None) or [])
     if getattr(args, "lease_ms", None):
         extra["transport/link/tx/lease"] = args.lease_ms
     if getattr(args, "tls_ca", None):
@@ -72,16 +77,21 @@ def bus_extra(args: argparse.Namespace) -> dict:
     return extra
 
 
+def zenoh_entries(items: list[str]) -> dict:
+    """``KEY=VALUE`` strings as Zenoh config entries: VALUE parsed as JSON, else taken as a string."""
+    out: dict = {}
+    for item in items:
+        k, sep, v = item.partition("=")
+        if not sep or not k:
+            raise ValueError(f"--zenoh {item!r}: give KEY=VALUE, e.g. transport/link/tx/lease=3000")
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
 def open_bus(args: argparse.Namespace, run_id: str, service: str, lossy: bool = False) -> Bus:
+    """The service's bus from its Zenoh options; ``lossy`` for a best-effort consumer (the monitor)."""
     extra = bus_extra(args) or None
-    inbox = LOSSY_INBOX if lossy else LOSSLESS_INBOX
-    return Bus(
-        run_id,
-        service,
-        connect=args.connect,
-        listen=args.listen,
-        mode=args.mode,
-        lossy=lossy,
-        extra=extra,
-        inbox_size=inbox,
-    )
+    return Bus(run_id, service, connect=args.connect, listen=args.listen, mode=args.mode, lossy=lossy, extra=extra)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from swarmslam.common.cli.busopts import zenoh_entries
 from swarmslam.common.cli.options import add_run_options, config_from_args, rate_type
 from swarmslam.common.runtime.pipeline import SUMMARY_NAME, run_pipeline, simulator_source
 
@@ -41,7 +43,29 @@ def register(sub) -> None:
         help="folder for run.mcap, summary.json, config.json and service logs (default recordings/<run id>)",
     )
     add_launch_options(p)
+    add_zenoh_options(p)
     p.set_defaults(func=run)
+
+
+def add_zenoh_options(p) -> None:
+    """Zenoh settings passed to the launcher's router and every service (``replay`` has them from its
+    bus options)."""
+    g = p.add_argument_group("Zenoh (the launcher's router and every service)")
+    g.add_argument(
+        "--lease-ms",
+        type=int,
+        metavar="MS",
+        help="link lease: a service frozen or cut off longer than this is declared gone (Zenoh's default 10000; "
+        "docs/operations.md, 'Faults')",
+    )
+    g.add_argument(
+        "--zenoh",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="one Zenoh configuration entry for every service, VALUE as JSON (repeatable), e.g. "
+        "transport/link/tcp/so_sndbuf=65536",
+    )
 
 
 def add_launch_options(p) -> None:
@@ -122,14 +146,32 @@ def print_summary(s: dict[str, Any]) -> None:
         print(f"  FAILED: {s['failure']}")
 
 
-def run(args: argparse.Namespace) -> int:
-    import dataclasses
+def preflight(cfg) -> None:
+    """Refuse, before any service starts, what the services would refuse: the world and the filter
+    settings (a ``--config`` file's included), each with the message the service would give."""
+    from swarmslam.common.config import make_filter_config
+    from swarmslam.common.world import load_world
 
+    fields = dataclasses.asdict(cfg.filter)
+    make_filter_config(fields.pop("variant"), **fields)
+    load_world(cfg.world)
+
+
+def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
+    preflight(cfg)
     if not args.run_id:
         cfg = dataclasses.replace(cfg, run_id=default_run_id(cfg))
     out = Path(args.out) if args.out else Path("recordings") / cfg.run_id
     return launch(cfg, out, simulator_source(args.rate), args)
+
+
+def zenoh_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The Zenoh config entries of the launch options (--zenoh, --lease-ms)."""
+    entries = zenoh_entries(getattr(args, "zenoh", None) or [])
+    if getattr(args, "lease_ms", None):
+        entries["transport/link/tx/lease"] = args.lease_ms
+    return entries
 
 
 def launch(cfg, out: Path, source_argv: list[str], args: argparse.Namespace) -> int:
@@ -143,15 +185,18 @@ def launch(cfg, out: Path, source_argv: list[str], args: argparse.Namespace) -> 
         timeout=args.timeout,
         restart_on_failure=getattr(args, "restart_on_failure", False),
         progress=not args.quiet,
+        zenoh=zenoh_options(args),
     )
     s = res.summary
     print_summary(s)
     warning = r_floor_warning(s, cfg.filter.r_floor_sigma)
     if warning:
         print(f"  {warning}")
-    print(f"  recording: {res.recording}\n  summary:   {out / SUMMARY_NAME}")
+    print(f"  recording: {res.recording or 'none written'}\n  summary:   {out / SUMMARY_NAME}")
     if res.code != 0:
         print(f"run failed: {res.reason} (service logs in {out})")
+        for name, line in res.errors.items():
+            print(f"  {name}: {line}")
         return 1
     if res.lost:
         print(f"run lost {s['messages_lost']} messages: {s['messages_lost_by_subscription']}")

@@ -21,6 +21,7 @@ import json
 import logging
 import os
 import queue
+import re
 import signal
 import socket
 import subprocess
@@ -63,6 +64,23 @@ class RunResult:
     recording: Path | None = None
 
 
+_EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt)\b.*")
+
+
+def last_error_line(path: Path) -> str | None:
+    """The last line of a service's log that says what went wrong: an ERROR record, a command's
+    ``error:`` message or a traceback's final line; None when there is none."""
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        text = line.strip()
+        if " ERROR " in text or " CRITICAL " in text or ": error: " in text or _EXCEPTION_LINE.match(text):
+            return text
+    return None
+
+
 def account(statuses: dict[str, dict[str, Any]], source: str = "sim") -> tuple[int, int, dict[str, int]]:
     """Messages lost and rejected over all subscriptions, from the services' final counters."""
     sent: dict[str, int] = {}
@@ -99,6 +117,7 @@ class Launcher:
         verbose: bool = False,
         restart: Collection[str] = (),
         max_restarts: int = 1,
+        zenoh: dict[str, Any] | None = None,
     ) -> None:
         unknown = set(restart) - set(RESTARTABLE)
         if unknown:
@@ -110,7 +129,8 @@ class Launcher:
         self.config_file.write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True))
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.hub = Bus(cfg.run_id, "launcher", listen=[self.endpoint], mode="router")
+        self.zenoh = dict(zenoh or {})  # Zenoh config entries for the hub and every service (--zenoh)
+        self.hub = Bus(cfg.run_id, "launcher", listen=[self.endpoint], mode="router", extra=self.zenoh)
         self.procs: dict[str, subprocess.Popen] = {}
         self.alive: dict[str, bool] = {}
         self.statuses: dict[str, dict[str, Any]] = {}
@@ -158,6 +178,8 @@ class Launcher:
             "--run",
             self.cfg.run_id,
         ]
+        for k, v in self.zenoh.items():
+            cmd += ["--zenoh", f"{k}={json.dumps(v)}"]
         logf = self.out / f"{name}.log"
         self.logs[name] = logf
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -364,6 +386,18 @@ def finish_summary(res: RunResult, launcher: Launcher, wall: float, source: str 
             "failure": res.reason,
             "restarts": launcher.restarts,
             "messages_repaired": repaired,  # missed after a restart, filled from the recorder
+            # per service: how long its publications were held back by a full consumer queue, and the
+            # source's stalls (held at a step by back-pressure or the window: a consumer not draining)
+            "back_pressure": {
+                n: st["counters"]["blocked"] for n, st in launcher.statuses.items() if "blocked" in st["counters"]
+            },
+            "source_stalls": launcher.statuses.get(source, {}).get("counters", {}).get("stalls"),
+            # per best-effort service: messages its inbox dropped and the gaps it saw (dropped upstream)
+            "best_effort": {
+                n: {"dropped": st["counters"].get("dropped", 0), "gaps": sum(st["counters"].get("lost", {}).values())}
+                for n, st in launcher.statuses.items()
+                if n in launcher.best_effort
+            },
             "run_id": launcher.cfg.run_id,
             "recording": str(res.recording) if res.recording else None,
         }

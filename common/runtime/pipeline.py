@@ -17,7 +17,7 @@ from typing import Any
 
 from swarmslam.common import topology
 from swarmslam.common.config import RunConfig
-from swarmslam.common.runtime.launcher import Launcher, finish_summary, scan_progress
+from swarmslam.common.runtime.launcher import Launcher, finish_summary, last_error_line, scan_progress
 
 RECORDING_NAME = "run.mcap"
 SUMMARY_NAME = "summary.json"
@@ -26,12 +26,14 @@ SUMMARY_NAME = "summary.json"
 @dataclass
 class PipelineResult:
     """What a run came to: exit code (0: every service finished, nothing lost), the summary
-    (evaluator figures plus accounting), the recording's path and, on failure, why."""
+    (evaluator figures plus accounting), the recording's path (None if none was written) and, on
+    failure, why: the reason and each failed service's last error line from its log."""
 
     code: int
     summary: dict[str, Any] = field(default_factory=dict)
     recording: Path | None = None
     reason: str = ""
+    errors: dict[str, str] = field(default_factory=dict)
 
     @property
     def lost(self) -> int:
@@ -59,6 +61,7 @@ def run_pipeline(
     restart_on_failure: bool = False,
     progress: bool = True,
     attach: Callable[[Launcher], Callable[[], None]] | None = None,
+    zenoh: dict[str, Any] | None = None,
 ) -> PipelineResult:
     """Run ``cfg`` as separate processes over Zenoh on loopback and write ``out/summary.json``.
 
@@ -67,13 +70,16 @@ def run_pipeline(
     too. ``restart_on_failure`` restarts a failed pose filter or mapper once each (``--resume``).
     ``attach(launcher)`` is called before any service starts and returns a function called once
     they have stopped, before the launcher closes (the bench measures latency and memory so).
+    ``zenoh``: Zenoh config entries for the launcher's router and every service (e.g. a shorter
+    lease, ``transport/link/tx/lease``). The monitor is best-effort: the source waits for it so
+    that the view starts at the first message, but its loss or freeze never stops the run.
     """
     from tqdm import tqdm
 
     out = Path(out)
     source = list(source) if source is not None else simulator_source(rate)
     restart = topology.RESTARTABLE if restart_on_failure else ()
-    launcher = Launcher(cfg, out, restart=restart)
+    launcher = Launcher(cfg, out, restart=restart, zenoh=zenoh)
     recording = out / RECORDING_NAME
     detach = attach(launcher) if attach is not None else None
     bar = tqdm(desc="scans", unit="scan", dynamic_ncols=True, disable=not progress, leave=progress)
@@ -84,7 +90,7 @@ def run_pipeline(
         if viewer or save_rrd:
             mon = ["monitor"] + (["--viewer"] if viewer else []) + (["--save", save_rrd] if save_rrd else [])
             launcher.start("monitor", mon, best_effort=True)
-            expect.append("monitor")  # the source waits for it, so the view starts at the first message
+            expect.append("monitor")  # waited for, never fatal: serve_source treats topology.BEST_EFFORT so
         if restart:  # the source waits for a lost pose filter or mapper to come back
             source = [*source, "--allow-restart", ",".join(restart)]
         launcher.start("sim", [*source, "--expect", ",".join(expect)])
@@ -95,7 +101,9 @@ def run_pipeline(
         if detach is not None:
             detach()
         launcher.close()
-    res.recording = recording
+    res.recording = recording if recording.exists() else None
+    errors = {name: line for name in res.failed if (line := last_error_line(launcher.logs.get(name, out / "-")))}
     summary = finish_summary(res, launcher, wall)
+    summary["errors"] = errors
     (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=1, sort_keys=True))
-    return PipelineResult(res.code, summary, recording, res.reason)
+    return PipelineResult(res.code, summary, res.recording, res.reason, errors)

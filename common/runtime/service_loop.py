@@ -10,7 +10,14 @@ with the start handshake and flow control. Statuses (ready, progress, done, fail
 from its last keyframe and feeds it the recorded inputs after it, publishing only the outputs the
 recording does not already hold, then goes on live; its statuses then say ``resumed`` once it has
 caught up. ``serve_source`` given ``restartable`` services waits for one of them that is lost
-(for the launcher to restart it) instead of stopping the run.
+(for the launcher to restart it) instead of stopping the run. Best-effort services
+(``topology.BEST_EFFORT``: the monitor) are never fatal to anyone: the source may wait for them
+to start, and goes on without them.
+
+No loop sleeps for subscriptions to propagate: the source probes its topics until every expected
+consumer acknowledges (``Bus.probe``), a service probes each output topic before its first
+message on it, and a resumed service asks its publishers to probe it (``Bus.await_routes``)
+before it cuts its history (docs/architecture.md, "Start handshake and flow control").
 """
 
 from __future__ import annotations
@@ -34,7 +41,8 @@ log = logging.getLogger("swarmslam.service")
 
 PROGRESS_EVERY_S = 0.5
 LINGER_S = 120.0  # longest a finished service waits for the recorder to drain its messages
-SETTLE_S = 0.3  # subscriber declarations propagate asynchronously: wait this long before relying on them
+ROUTE_TIMEOUT_S = 30.0  # longest a route probe waits for consumers (or publishers) to answer
+BEST_EFFORT_READY_S = 10.0  # longest the source waits for a best-effort service before it starts without
 RESTART_GRACE_S = 60.0  # longest the source waits for a restartable service to come back
 SLOW_PUBLISH_S = 1.0  # a publication blocked longer than this is logged
 
@@ -76,6 +84,28 @@ class Counters:
         return out
 
 
+class Stalls:
+    """How long a source was held at each control step beyond its own pacing: in blocked
+    publications (back-pressure) and at the flow-control window. A stall of seconds means a
+    consumer stopped draining and the run paused for it."""
+
+    LONG_S = 1.0
+
+    def __init__(self) -> None:
+        self.longest_s = 0.0
+        self.long = 0
+        self.long_s = 0.0
+
+    def add(self, held: float) -> None:
+        self.longest_s = max(self.longest_s, held)
+        if held > self.LONG_S:
+            self.long += 1
+            self.long_s += held
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"longest_s": round(self.longest_s, 3), "over_1s": self.long, "over_1s_total_s": round(self.long_s, 3)}
+
+
 class Service:
     """Shared plumbing: status publication, signal handling, publishing stamped outputs."""
 
@@ -93,6 +123,8 @@ class Service:
         self.restarted: set[str] = set()  # peers that were lost and came back
         self.skip_repeats = False
         self.suppressed = 0
+        self._probed: set[str] = set()  # output topics whose route has been probed
+        self.stalls: Stalls | None = None  # a source's stalls (serve_source)
 
     def watch_peers(self) -> None:
         """Track the run's liveliness tokens (call before publishing, so the history is in).
@@ -104,6 +136,8 @@ class Service:
         """
 
         def on_change(name: str, up: bool) -> None:
+            if name in topology.BEST_EFFORT:  # a best-effort consumer coming and going changes nothing here
+                return
             if up and self.peers.get(name) is False:
                 self.restarted.add(name)
                 self.skip_repeats = True
@@ -128,6 +162,23 @@ class Service:
             signal.signal(signal.SIGTERM, handler)
             signal.signal(signal.SIGINT, handler)
 
+    def counters(self) -> dict[str, Any]:
+        """The counters a status carries: the per-topic counts, plus the time this service's
+        publications were held back (back-pressure) and, on a lossy bus, the inbox's drops."""
+        out = self.c.as_dict()
+        bus = self.bus
+        if getattr(bus, "blocked_puts", 0):
+            out["blocked"] = {
+                "seconds": round(bus.blocked_s, 3),
+                "longest_s": round(bus.blocked_max_s, 3),
+                "puts": bus.blocked_puts,
+            }
+        if getattr(bus, "lossy", False):
+            out["dropped"] = bus.dropped
+        if self.stalls is not None:
+            out["stalls"] = self.stalls.as_dict()
+        return out
+
     def status(self, state: str, detail: str = "") -> None:
         msg = self.c.stamper.stamp(
             f"status/{self.name}",
@@ -135,7 +186,7 @@ class Service:
                 "service": self.name,
                 "state": state,
                 "scan": self.scan,
-                "counters": self.c.as_dict(),
+                "counters": self.counters(),
                 "detail": detail,
             },
         )
@@ -152,6 +203,8 @@ class Service:
         if msg["seq"] < self.recorded.get(topic, 0):  # recomputed by a resumed service, recorded already
             self.suppressed += 1
             return msg
+        if topic not in self._probed:
+            self.probe_route(topic)
         t0 = time.monotonic()
         self.bus.publish(topic, messages.encode(schema_topic(topic), msg))
         blocked = time.monotonic() - t0
@@ -160,6 +213,16 @@ class Service:
         if "scan" in payload and isinstance(payload["scan"], int):
             self.scan = max(self.scan, payload["scan"])
         return msg
+
+    def probe_route(self, topic: str) -> None:
+        """Before the first message on ``topic``: probe it until every live lossless consumer of it
+        has acknowledged, so that no consumer misses a first message to a subscription still on its
+        way (raises TimeoutError naming the consumer after ``ROUTE_TIMEOUT_S``)."""
+        self._probed.add(topic)
+        if getattr(self.bus, "lossy", False) or topic not in topology.TOPICS:
+            return
+        consumers = [s for s in self.bus.alive_services() if s != self.name and topic in topology.inputs_of(s)]
+        self.bus.probe([topic], {s: [topic] for s in consumers}, timeout=ROUTE_TIMEOUT_S)
 
     def receive(self, topic: str, data: bytes, commit: bool = True) -> dict[str, Any] | None:
         """Decode, validate and sequence-check one sample; None (counted, logged) if rejected.
@@ -198,8 +261,8 @@ def serve_node(node: Any, bus: Bus, idle_timeout: float | None = None, resume: A
     bus.declare_alive()
     backlog: deque[tuple[str, bytes]] = deque()  # recorded history, fed before the inbox
     if resume is not None:
-        time.sleep(SETTLE_S)  # live delivery must have begun before the history is cut
         try:
+            _await_live_inputs(node, bus)  # live delivery must have begun before the history is cut
             backlog.extend(_restore(node, svc, resume))
         except Exception as exc:  # no recorder, a damaged keyframe, ...: this service cannot resume
             log.exception("%s could not resume", node.name)
@@ -278,6 +341,17 @@ def serve_node(node: Any, bus: Bus, idle_timeout: float | None = None, resume: A
         with contextlib.suppress(Exception):  # the bus may be gone too
             svc.status("failed", f"{type(exc).__name__}: {exc}")
         return 1
+
+
+def _await_live_inputs(node: Any, bus: Bus) -> None:
+    """Until the running publishers of ``node``'s inputs deliver to this service (route probes)."""
+    alive = bus.alive_services()
+    sources: dict[str, list[str]] = {}
+    for topic in node.inputs:
+        pub = topology.publisher(topic)
+        if pub in alive:
+            sources.setdefault(pub, []).append(topic)
+    bus.await_routes(sources, ROUTE_TIMEOUT_S)
 
 
 def _repair_source(svc: Service, node: Any, lossless: bool) -> Any:
@@ -359,10 +433,25 @@ def serve_sim(
     ready_timeout: float = 60.0,
     restartable: Collection[str] = (),
     restart_grace: float = RESTART_GRACE_S,
+    best_effort: Collection[str] = (),
 ) -> int:
     """Run the simulator as the run's source (see :func:`serve_source`)."""
     svc = Service(bus, "sim")
-    return serve_source(svc, sim_batches(node, svc), expect, rate, window, ready_timeout, restartable, restart_grace)
+    return serve_source(
+        svc, sim_batches(node, svc), expect, rate, window, ready_timeout, restartable, restart_grace, best_effort
+    )
+
+
+def _wait_ready(
+    svc: Service, lock: threading.Condition, alive: dict[str, bool], names: list[str], until: float
+) -> list[str]:
+    """Wait (holding ``lock``) until every one of ``names`` has its liveliness token, or ``until``;
+    return those still missing."""
+    while True:
+        missing = [s for s in names if not alive.get(s)]
+        if not missing or svc.stop.is_set() or time.monotonic() > until:
+            return missing
+        lock.wait(0.1)
 
 
 def serve_source(
@@ -374,20 +463,28 @@ def serve_source(
     ready_timeout: float = 60.0,
     restartable: Collection[str] = (),
     restart_grace: float = RESTART_GRACE_S,
+    best_effort: Collection[str] = (),
 ) -> int:
     """Publish a run's input streams once every expected service is ready.
 
     ``batches`` yields one control step's messages at a time (the simulator, or a recording
     being replayed). ``rate`` 0 runs as fast as the consumers allow, at most ``window`` scans
     ahead of the slowest flow-control topic (the evaluator's metrics if expected, else the
-    mapper's map); a positive rate paces sim time at that multiple of real time. Waiting at the
-    window, a lost expected service stops the run, unless it is ``restartable``: then the source
-    waits up to ``restart_grace`` seconds for it to come back (``swarmslam run
-    --restart-on-failure`` restarts it with ``--resume``; everything published meanwhile is in the
-    recording, which the resumed service reads).
+    mapper's map); a positive rate paces sim time at that multiple of real time. Before the first
+    message the source probes its topics until every expected service has acknowledged them
+    (its subscriptions reach the source). Waiting at the window, a lost expected service stops
+    the run, unless it is ``restartable``: then the source waits up to ``restart_grace`` seconds
+    for it to come back (``swarmslam run --restart-on-failure`` restarts it with ``--resume``;
+    everything published meanwhile is in the recording, which the resumed service reads).
+
+    ``best_effort`` services (and any of ``topology.BEST_EFFORT`` named in ``expect``) are waited
+    for up to ``BEST_EFFORT_READY_S`` so that they see the first message, and are never fatal:
+    the source starts without them and ignores their loss.
     """
     bus = svc.bus
     svc.install_signals()
+    best_effort = list(dict.fromkeys([*best_effort, *(s for s in expect if s in topology.BEST_EFFORT)]))
+    expect = [s for s in expect if s not in best_effort]
     alive: dict[str, bool] = {}
     lock = threading.Condition()
 
@@ -403,16 +500,27 @@ def serve_source(
         bus.subscribe([flow])
     bus.watch_alive(on_alive)
     bus.declare_alive()
-    deadline = time.monotonic() + ready_timeout
     with lock:
-        while not all(alive.get(s) for s in expect):
-            if svc.stop.is_set() or time.monotonic() > deadline:
-                missing = [s for s in expect if not alive.get(s)]
-                svc.status("failed", f"services not ready: {missing}")
-                log.error("%s: services not ready after %.0f s: %s", svc.name, ready_timeout, ", ".join(missing))
-                return 1
-            lock.wait(0.1)
-    time.sleep(SETTLE_S)  # subscriber declarations propagate asynchronously; the tokens came after them
+        missing = _wait_ready(svc, lock, alive, expect, time.monotonic() + ready_timeout)
+        if missing:
+            svc.status("failed", f"services not ready: {missing}")
+            log.error("%s: services not ready after %.0f s: %s", svc.name, ready_timeout, ", ".join(missing))
+            return 1
+        late = _wait_ready(svc, lock, alive, best_effort, time.monotonic() + BEST_EFFORT_READY_S)
+    topics = topology.outputs_of(topology.SOURCE)
+    try:  # the tokens came after the subscriptions, but may have travelled faster: probe the routes
+        bus.probe(topics, {s: topology.inputs_of(s) for s in expect}, timeout=ROUTE_TIMEOUT_S)
+    except TimeoutError as exc:
+        svc.status("failed", str(exc))
+        log.error("%s", exc)
+        return 1
+    ready = [s for s in best_effort if s not in late]
+    try:
+        bus.probe(topics, {s: topics for s in ready}, timeout=BEST_EFFORT_READY_S, live=True)
+    except TimeoutError as exc:
+        late.append(str(exc))
+    if late:
+        log.warning("%s: starting without best-effort %s", svc.name, ", ".join(late))
     svc.status("ready")
 
     def drain(block: bool) -> None:
@@ -430,10 +538,12 @@ def serve_source(
     scans = 0
     finished = False
     lost_since: dict[str, float] = {}  # restartable services gone, since when
+    svc.stalls = Stalls()
     try:
         for batch in batches:
             if svc.stop.is_set():
                 break
+            t_batch, slept = time.monotonic(), 0.0
             t_sim = None
             for topic, data, msg in batch:
                 bus.publish(topic, data)
@@ -449,6 +559,7 @@ def serve_source(
                 lag = start + t_sim / rate - time.monotonic()
                 if lag > 0:
                     time.sleep(lag)
+                    slept = lag
             if flow:
                 drain(False)
                 while scans - 1 - done_scan["k"] > window and not svc.stop.is_set():
@@ -465,6 +576,12 @@ def serve_source(
                         svc.status("failed", f"service lost: {fatal}")
                         return 1
                     drain(True)
+                if svc.c.seq.lost:
+                    detail = f"lost messages: {svc.c.seq.lost}"
+                    log.error("%s: %s", svc.name, detail)
+                    svc.status("failed", detail)
+                    return 1
+            svc.stalls.add(time.monotonic() - t_batch - slept)
             svc.maybe_progress()
         if not finished:
             svc.status("stopped", "stopped before the end of the run")

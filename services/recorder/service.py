@@ -10,6 +10,10 @@ It also answers history queries (``recorder/history``, common/runtime/resume.py)
 mapper resuming from its last keyframe: from its own loop, after writing out every message already
 in its inbox, it flushes the file and replies with what ``resume.read_history`` finds in it.
 A service that reports ``failed`` and then comes back (restarted) counts as unfinished again.
+
+A sequence gap on a topic of the pipeline (``topology.TOPICS``) means a lost message: the
+recorder finishes the file up to there and reports ``failed`` naming the topic, which stops the
+run. Gaps in statuses (a first status may precede the recorder's subscription) are only counted.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from swarmslam.common import topology
 from swarmslam.common.bus import Bus
 from swarmslam.common.recording import RecordingWriter
 from swarmslam.common.runtime.resume import HISTORY_KEY, answer_history_request
@@ -39,6 +44,9 @@ def serve_recorder(bus: Bus, path: Path, metadata: dict[str, Any], expect: list[
     log.info("recorder writing %s", path)
     finished: set[str] = set()
     t_ns = 0
+
+    def lost() -> dict[str, int]:
+        return {t: n for t, n in svc.c.seq.lost.items() if t in topology.TOPICS}
 
     def record(topic: str, data: bytes) -> None:
         nonlocal t_ns
@@ -92,6 +100,12 @@ def serve_recorder(bus: Bus, path: Path, metadata: dict[str, Any], expect: list[
                 svc.maybe_progress()
                 continue
             record(topic, data)
+            if lost():
+                detail = f"lost messages: {lost()}"
+                log.error("recorder: %s", detail)
+                writer.finish()
+                svc.status("failed", detail)
+                return 1
             if expect and finished >= set(expect):
                 break
             svc.maybe_progress()

@@ -1,0 +1,168 @@
+"""Faults over the real bus: a best-effort monitor killed or frozen mid-run changes nothing, a frozen
+recorder pauses the simulator (back-pressure that engages) and loses nothing, and a dead simulator,
+evaluator or recorder stops the run naming it. The fault matrix with every service and longer runs
+is ``benchmarks/fault_matrix.py`` (docs/operations.md, "Faults").
+
+Every fault lands mid-run, and the test checks that it did: the recording already holds data and
+the simulator process is still running when the signal is sent.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from swarmslam.common import codec
+from swarmslam.common.messages import OUTPUT_TOPICS
+from swarmslam.common.recording import read_recording
+from swarmslam.common.runtime.processes import find_service
+from swarmslam.common.tools.offline import run_offline
+from tests.conftest import short_config
+from tests.waiting import wait_for_data
+
+pytestmark = pytest.mark.zenoh
+
+SEED = 7
+PARTICLES = 10
+LEASE_MS = 3000  # shortened so that a freeze outlasts the lease within a short test
+SMALL_BUFFERS = ["--zenoh", "transport/link/tcp/so_sndbuf=16384", "--zenoh", "transport/link/tcp/so_rcvbuf=16384"]
+
+
+def start(out: Path, loops: int, *extra: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "swarmslam.common.cli.main", "run", "--world", "small", "--loops", str(loops)]
+    cmd += ["--particles", str(PARTICLES), "--seed", str(SEED), "--out", str(out), "--quiet", "--run", out.name]
+    return subprocess.Popen([*cmd, *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def mid_run(p: subprocess.Popen, out: Path, size: int = 60_000) -> psutil.Process:
+    """Wait until the run is under way (data recorded); return the simulator, checked still running."""
+    sim = find_service(p.pid, "sim", timeout=90)
+    wait_for_data(out, size, timeout=90)
+    assert sim.is_running() and sim.status() != psutil.STATUS_ZOMBIE, "the run ended before the fault"
+    return sim
+
+
+def finish(p: subprocess.Popen, timeout: float = 180) -> str:
+    try:
+        text, _ = p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return text
+
+
+def offline_outputs(loops: int) -> dict[str, list[bytes]]:
+    out: dict[str, list[bytes]] = {}
+    cfg = short_config("small", "fastslam1", particles=PARTICLES, seed=SEED, loops=loops)
+    run_offline(cfg, sink=lambda s, t, m: out.setdefault(t, []).append(codec.pack(m)))
+    return out
+
+
+def assert_complete_and_identical(out: Path, text: str, loops: int) -> dict:
+    """The run exited 0 with nothing lost, and every output message equals the offline engine's."""
+    s = json.loads((out / "summary.json").read_text())
+    assert s["messages_lost"] == 0 and not s["failed_services"], text
+    rec = read_recording(out / "run.mcap")
+    assert rec.complete
+    ref = offline_outputs(loops)
+    for t in OUTPUT_TOPICS:
+        assert [m.data for m in rec.by_topic(t)] == ref.get(t, []), t
+    return s
+
+
+def test_killed_monitor_changes_no_output_byte(tmp_path):
+    """At --rate max the simulator waits at its window all the time: a lost monitor must not count."""
+    out = tmp_path / "killmon"
+    p = start(out, 2, "--save-rrd", str(tmp_path / "view.rrd"))
+    mon = find_service(p.pid, "monitor", timeout=90)
+    mid_run(p, out)
+    os.kill(mon.pid, signal.SIGKILL)
+    text = finish(p)
+    assert p.returncode == 0, text
+    assert_complete_and_identical(out, text, 2)
+
+
+def test_monitor_frozen_past_the_lease_changes_no_output_byte(tmp_path):
+    """SIGSTOP the monitor for twice the (shortened) lease while the run goes on: its link is declared
+    dead meanwhile; the run neither waits for it nor stops."""
+    out = tmp_path / "stopmon"
+    p = start(out, 2, "--rate", "10", "--lease-ms", str(LEASE_MS), "--save-rrd", str(tmp_path / "view.rrd"))
+    mon = find_service(p.pid, "monitor", timeout=90)
+    sim = mid_run(p, out)
+    os.kill(mon.pid, signal.SIGSTOP)
+    try:
+        time.sleep(2 * LEASE_MS / 1000)  # the fault itself: a freeze of a fixed length
+        assert sim.is_running(), "the run ended before the lease expired: the test proves nothing"
+    finally:
+        os.kill(mon.pid, signal.SIGCONT)
+    text = finish(p)
+    assert p.returncode == 0, text
+    assert_complete_and_identical(out, text, 2)
+
+
+def test_frozen_recorder_pauses_the_simulator_and_loses_nothing(tmp_path):
+    """With small socket buffers the recorder's queues fill within a second of its freeze: the
+    simulator is held (its longest stall counted) for most of the freeze, then everything drains."""
+    out = tmp_path / "stoprec"
+    p = start(out, 3, *SMALL_BUFFERS)
+    rec = find_service(p.pid, "recorder", timeout=90)
+    sim = mid_run(p, out)
+    os.kill(rec.pid, signal.SIGSTOP)
+    freeze = 4.0  # below the 10 s lease: a pause, not a failure
+    try:
+        cpu0 = sim.cpu_times().user
+        time.sleep(freeze)
+        assert sim.is_running(), "the simulator finished during the freeze: back-pressure did not engage"
+        held_cpu = sim.cpu_times().user - cpu0
+    finally:
+        os.kill(rec.pid, signal.SIGCONT)
+    text = finish(p)
+    assert p.returncode == 0, text
+    s = json.loads((out / "summary.json").read_text())
+    assert s["messages_lost"] == 0, text
+    assert s["source_stalls"]["longest_s"] > 0.5 * freeze, s["source_stalls"]
+    assert held_cpu < 0.5, f"the simulator computed for {held_cpu:.2f} s of the {freeze} s freeze"
+    topics = read_recording(out / "run.mcap").topics()
+    assert topics["control"] == topics["pose"] == s["steps"] and topics["metrics"] == s["scans"] > 3 * 200
+
+
+@pytest.mark.parametrize("service", ["sim", "evaluator", "recorder"])
+def test_a_killed_service_stops_the_run_and_is_named(tmp_path, service):
+    out = tmp_path / f"kill-{service}"
+    p = start(out, 2, "--rate", "8")
+    target = find_service(p.pid, service, timeout=90)
+    mid_run(p, out)
+    os.kill(target.pid, signal.SIGKILL)
+    t_kill = time.monotonic()
+    text = finish(p, timeout=60)
+    stopped = time.monotonic() - t_kill
+    assert p.returncode != 0, text
+    assert f"run failed: {service} " in text, text
+    assert stopped < 10.0, f"took {stopped:.1f} s to stop"
+    s = json.loads((out / "summary.json").read_text())
+    assert s["failed_services"] == [service]
+    rec = read_recording(out / "run.mcap", warn=False)  # salvaged up to the kill if the recorder died
+    assert rec.topics().get("control", 0) > 100
+
+
+def test_bad_world_fails_before_anything_starts(tmp_path):
+    out = tmp_path / "never"
+    t0 = time.monotonic()
+    bad = subprocess.run(
+        [sys.executable, "-m", "swarmslam.common.cli.main", "run", "--world", "missing.json", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode in (1, 2)
+    assert "world file 'missing.json' not found: give a .mat or .json path, or one of default, small" in bad.stderr
+    assert not out.exists(), "a refused run must leave no folder"
+    assert time.monotonic() - t0 < 30, "refused only after services started"
