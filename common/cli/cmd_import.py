@@ -1,7 +1,8 @@
 """``swarmslam import``: convert a real dataset into a recording the filters run on unchanged.
 
-The library function is ``services.importers.utias.import_utias``; this module parses the options
-and prints what was kept and dropped.
+The library functions are ``common.tools.importers.utias.import_utias`` and
+``common.tools.importers.table.import_table``; this module parses the options and prints what was
+kept and dropped.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ import argparse
 from typing import Any
 
 from swarmslam.common.cli.options import GATE_OFF, gate_type
+from swarmslam.common.tools.importers.table import DEFAULT_MAX_TRUTH_GAP as TABLE_MAX_TRUTH_GAP
+from swarmslam.common.tools.importers.table import import_table
 from swarmslam.common.tools.importers.utias import (
     DEFAULT_GATE,
     DEFAULT_MAX_TRUTH_GAP,
@@ -22,7 +25,8 @@ from swarmslam.common.tools.importers.utias import (
 def register(sub: Any) -> None:
     p = sub.add_parser(
         "import",
-        help="convert a real dataset (UTIAS MRCLAM) into a recording for reprocess, replay and monitor",
+        help="convert a real dataset (UTIAS MRCLAM, or your own CSV tables) into a recording for reprocess, replay, "
+        "monitor and export",
         description="Convert a real dataset into an MCAP recording with the input topics of a simulated run "
         "(world, control, truth, scan, end), so that 'swarmslam reprocess', 'replay' and 'monitor' run on it "
         "unchanged. The recording carries a run configuration (FastSLAM 1.0, 100 particles, the chosen scenario "
@@ -80,6 +84,34 @@ def register(sub: Any) -> None:
         help=f"chi-square measurement gate recorded in the configuration (default {DEFAULT_GATE}; 'off': none)",
     )
     u.set_defaults(func=run_utias)
+    t = formats.add_parser(
+        "table",
+        help="your own robot's data as CSV files and a robot.yaml (docs/formats.md)",
+        description="Convert a folder in the table format (docs/formats.md): robot.yaml (or robot.json: motion "
+        "model, wheelbase, sensor noise, max range, field of view, filter settings), odometry.csv (t,v,turn_rate "
+        "for the unicycle model or t,v,steer for the bicycle), detections.csv (t,range,bearing[,id]: rows "
+        "sharing a time are one scan; without ids the filter runs with unknown data association), and "
+        "optionally truth.csv (t,x,y[,heading]) and landmarks.csv (id,x,y). Times in seconds, angles in "
+        "radians. As the UTIAS import: a command holds until the next odometry row, a scan follows a control "
+        "step ending at its time, the truth is interpolated at every step and invalid in longer gaps.",
+    )
+    t.add_argument("dir", metavar="DIR", help="the folder holding robot.yaml and the CSV files")
+    t.add_argument("--out", required=True, metavar="FILE.mcap", help="the recording to write (its folder is created)")
+    t.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="import only the first S seconds after the first odometry row (default: all)",
+    )
+    t.add_argument(
+        "--max-truth-gap",
+        type=float,
+        default=TABLE_MAX_TRUTH_GAP,
+        metavar="S",
+        help=f"a step between truth rows more than S seconds apart has no valid truth and is not scored "
+        f"(default {TABLE_MAX_TRUTH_GAP})",
+    )
+    t.set_defaults(func=run_table)
 
 
 def run_utias(args: argparse.Namespace) -> int:
@@ -97,6 +129,32 @@ def run_utias(args: argparse.Namespace) -> int:
         gate_probability=gate,
     )
     print_stats(stats, args.out)
+    return 0
+
+
+def run_table(args: argparse.Namespace) -> int:
+    s = import_table(args.dir, args.out, duration=args.duration, max_truth_gap=args.max_truth_gap)
+    print(f"swarmslam import table {s.name}: {s.duration_s:.1f} s -> {args.out}")
+    rows = [
+        ("odometry rows", s.odometry_rows),
+        ("  duplicate timestamps merged", s.duplicate_odometry),
+        ("control steps", s.control_steps),
+        ("  of them split at scan times", s.split_steps),
+        ("detections", s.detections),
+        ("  dropped: outside the odometry", s.detections_outside),
+        ("  dropped: repeats in a scan", s.dropped_repeat),
+        ("  used", s.detections_used),
+        ("scans", s.scans),
+        ("truth rows", s.truth_rows),
+        ("steps without valid truth", s.steps_without_truth),
+        ("true landmarks", s.landmarks),
+    ]
+    for label, value in rows:
+        print(f"  {label:34s} {value:>8d}")
+    if not s.with_ids:
+        print("  detections have no ids: the recording's filter runs with unknown data association (ml)")
+    if s.truth_rows and not s.truth_heading:
+        print("  the truth has no heading: heading errors are meaningless; compare translation only")
     return 0
 
 

@@ -1,4 +1,4 @@
-"""``swarmslam monitor``: watch a run in the Rerun viewer, live or from a recording, or save an .rrd."""
+"""``swarmslam monitor``: watch a run in the Rerun viewer (live or from a recording, or save an .rrd), or live in Foxglove."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 from pathlib import Path
+from typing import Any
 
 from swarmslam.common.cli.busopts import add_bus_options, open_bus
 
@@ -28,6 +29,10 @@ From a recording (--from FILE.mcap): convert as fast as possible, with the same 
 Sinks, any combination: --save FILE.rrd, --viewer (spawn a native viewer, bound to 127.0.0.1),
 --connect-viewer URL (a viewer or server already running). Without a display, use --save and
 open the file later where there is one: rerun FILE.rrd
+
+Live only: --foxglove also serves the run to Foxglove on ws://127.0.0.1:PORT (a WebSocket data
+source, loopback only), with the scene of 'swarmslam export --to foxglove'; it is a sink of its
+own, so the Rerun sinks become optional. For a recording, export it instead.
 """
 
 EPILOG = """\
@@ -36,6 +41,7 @@ examples:
   rerun run.rrd                                                      # then look at it
   swarmslam monitor --from run.mcap --viewer                         # straight into a viewer
   swarmslam monitor --run myrun --connect tcp/127.0.0.1:7447 --viewer --save live.rrd
+  swarmslam monitor --run myrun --connect tcp/127.0.0.1:7447 --foxglove  # open ws://127.0.0.1:8765 in Foxglove
   swarmslam run --viewer                                             # starts this monitor too
 """
 
@@ -83,6 +89,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="PORT",
         help="port of the spawned viewer's gRPC server (default 9876)",
     )
+    out.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="live: serve the run to Foxglove on a WebSocket on 127.0.0.1 (open ws://127.0.0.1:PORT in Foxglove)",
+    )
+    out.add_argument(
+        "--foxglove-port",
+        type=int,
+        default=8765,
+        metavar="PORT",
+        help="port of the Foxglove WebSocket server (default 8765; 0 picks a free one, printed at start)",
+    )
     tune = p.add_argument_group("view")
     tune.add_argument(
         "--particles-every",
@@ -104,11 +122,17 @@ def _sinks(args: argparse.Namespace) -> bool:
     if spawn and not has_display():
         log.warning("monitor: no display (DISPLAY and WAYLAND_DISPLAY unset): not spawning a viewer")
         spawn = False
-    if not (spawn or args.save or args.connect_viewer):
+    if args.foxglove and args.source:
+        raise ValueError(
+            "--foxglove serves a live run; for a recording use: swarmslam export FILE.mcap --to foxglove OUT.mcap"
+        )
+    if not 0 <= args.foxglove_port <= 65535:
+        raise ValueError("--foxglove-port must be 0-65535")
+    if not (spawn or args.save or args.connect_viewer or args.foxglove):
         hint = ""
         if args.viewer:
             hint = " (no display here: use --save FILE.rrd, then 'rerun FILE.rrd' where there is one)"
-        raise ValueError(f"nothing to log to: give --save FILE.rrd, --viewer or --connect-viewer URL{hint}")
+        raise ValueError(f"nothing to log to: give --save FILE.rrd, --viewer, --connect-viewer URL or --foxglove{hint}")
     return spawn
 
 
@@ -155,15 +179,37 @@ def _live(args: argparse.Namespace, spawn: bool) -> int:
 
     config = json.loads(Path(args.config).read_text()) if args.config else None
     run_id = args.run_id or (str(config["run_id"]) if config and config.get("run_id") else "run")
-    bridge = RerunBridge(
-        args.save,
-        spawn=spawn,
-        connect=args.connect_viewer,
-        recording_name=run_id,
-        particles_every=args.particles_every,
-        viewer_port=args.viewer_port,
-    )
+    bridges: list[Any] = []
     try:
+        if spawn or args.save or args.connect_viewer:
+            bridges.append(
+                RerunBridge(
+                    args.save,
+                    spawn=spawn,
+                    connect=args.connect_viewer,
+                    recording_name=run_id,
+                    particles_every=args.particles_every,
+                    viewer_port=args.viewer_port,
+                )
+            )
+        if args.foxglove:
+            from swarmslam.services.monitor.foxglove_bridge import FoxgloveLive
+
+            try:
+                live = FoxgloveLive(args.foxglove_port, name=f"swarmslam {run_id}")
+            except RuntimeError as exc:  # best-effort: without it the Rerun sinks go on, if any
+                what = f"could not serve Foxglove on 127.0.0.1:{args.foxglove_port} ({exc}): choose another --foxglove-port"
+                if not bridges:
+                    raise RuntimeError(what) from None
+                log.warning("monitor: %s; going on with the Rerun sinks", what)
+            else:
+                bridges.append(live)
+                print(f"Foxglove: open {live.url()} as a WebSocket data source", flush=True)
+        bridge: Any = bridges[0]
+        if len(bridges) > 1:
+            from swarmslam.services.monitor.foxglove_bridge import TeeBridge
+
+            bridge = TeeBridge(*bridges)
         if config is not None:
             bridge.log_config({"config": config})
         node = MonitorNode(bridge, linger=LINGER_S)
@@ -173,6 +219,7 @@ def _live(args: argparse.Namespace, spawn: bool) -> int:
         finally:
             bus.close()
     finally:
-        bridge.close()
+        for b in bridges:
+            b.close()
         if args.save:
             print(f"wrote {args.save}; open it with: rerun {args.save}")

@@ -21,6 +21,7 @@ COMMANDS = [
     "reprocess",
     "diff",
     "info",
+    "export",
     "import",
     "monitor",
     "router",
