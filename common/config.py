@@ -123,8 +123,11 @@ class FilterConfig:
     association_probability: float = 0.999  # p0: the N(0, R) density at this χ²₂ quantile
     new_landmark_probability: float = 0.999999  # new only beyond this χ²₂ quantile of every landmark
     association_pose_spread: bool = True  # associate with the particle set's pose covariance in S
+    # how far the vehicle's frame drifts from a landmark's while it is out of sight, m/√s: a landmark
+    # last seen Δt ago is associated with Σ + drift² Δt I (a loop closure), not weighted with it
+    association_drift: float = 0.3
     evidence_hit: float = 1.0  # a landmark's existence evidence: + when associated (starts at one hit)
-    evidence_miss: float = 0.5  # - when in the sensor's field and not associated; removed at <= 0
+    evidence_miss: float = 2.0  # - when in the sensor's field and not associated; removed at <= 0
     evidence_view_margin_m: float = 1.0  # a miss counts only this far inside the field's edges
     evidence_confirm: float = 2.0  # the final map holds the landmarks with at least this evidence
     prior_margin_m: float = 3.0  # the map prior holds landmarks within max range + this of each pose

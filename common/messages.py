@@ -61,6 +61,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "t": F,
         "ids?": A("i8", "K"),
         "labels?": A("i8", "M", "K"),
+        "seen?": A("f8", "M", "K"),  # ml: sim time each landmark was last associated
         "mean": A("f8", "M", "K", 2),
         "cov": A("f8", "M", "K", 2, 2),
         "r": A("f8", 2, 2),

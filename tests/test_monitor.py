@@ -404,3 +404,19 @@ def test_live_monitor_over_zenoh(tmp_path: Path, run: dict[str, Any]) -> None:
     assert code == 0, proc.stdout.read().decode() if proc.stdout else ""
     rows, static, _ = read_rrd(out)
     assert len(rows["/" + mb.PARTICLES]) == 3 and "/" + mb.TRUE_LANDMARKS in static
+
+
+def test_unknown_association_is_drawn_with_its_statistics(tmp_path: Path) -> None:
+    """An ml run: the best particle's landmarks as one entity, and the association counts as series."""
+    sc = dataclasses.replace(load_scenario("bailey-clutter"), loops=1)
+    fc = make_filter_config("fastslam1", particles=10, association="ml")
+    cfg = RunConfig(run_id="monitor-ml", seed=2, world="small", scenario=sc, filter=fc)
+    mcap = tmp_path / "ml.mcap"
+    write_recording(mcap, cfg)
+    res = convert_recording(mcap, tmp_path / "ml.rrd")
+    assert not res.rejected
+    rows, _, _ = read_rrd(tmp_path / "ml.rrd")
+    assert len(rows["/map/estimated_near_best"]) == 217
+    new = [d["Scalars:scalars"][0] for _, _, d in rows["/plots/association/new"]]
+    assert sum(new) >= 9  # every true landmark was created once, and clutter besides
+    assert rows["/plots/association/reobserved"]

@@ -177,6 +177,7 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
                 "association_probability",
                 "new_landmark_probability",
                 "association_pose_spread",
+                "association_drift",
                 "evidence_hit",
                 "evidence_miss",
                 "evidence_view_margin_m",

@@ -28,6 +28,7 @@ class Prior:
     labels: np.ndarray
     mean: np.ndarray
     cov: np.ndarray
+    seen: np.ndarray  # (M, K) sim time each landmark was last associated (or created)
 
 
 @dataclass
@@ -56,6 +57,7 @@ class AssociatedMaps:
         self.means = np.zeros((particles, capacity, 2))
         self.covs = np.zeros((particles, capacity, 2, 2))
         self.evidence = np.zeros((particles, capacity))
+        self.seen = np.zeros((particles, capacity))
 
     @property
     def capacity(self) -> int:
@@ -74,7 +76,8 @@ class AssociatedMaps:
         labels = np.where(valid, self.labels[rows, safe], -1)
         mean = np.where(valid[..., None], self.means[rows, safe], 0.0)
         cov = np.where(valid[..., None, None], self.covs[rows, safe], 0.0)
-        return Prior(cols, labels, mean, cov)
+        seen = np.where(valid, self.seen[rows, safe], 0.0)
+        return Prior(cols, labels, mean, cov, seen)
 
     def _free_columns(self, need: np.ndarray) -> np.ndarray:
         """For each particle, its first ``need[i]`` free columns in order (M, max need), growing as needed."""
@@ -92,9 +95,10 @@ class AssociatedMaps:
         cap = max(2 * self.capacity, at_least)
         m, c = self.particles, self.capacity
         labels = np.full((m, cap), -1, dtype=np.int64)
-        means, covs, ev = np.zeros((m, cap, 2)), np.zeros((m, cap, 2, 2)), np.zeros((m, cap))
+        means, covs, ev, seen = np.zeros((m, cap, 2)), np.zeros((m, cap, 2, 2)), np.zeros((m, cap)), np.zeros((m, cap))
         labels[:, :c], means[:, :c], covs[:, :c], ev[:, :c] = self.labels, self.means, self.covs, self.evidence
-        self.labels, self.means, self.covs, self.evidence = labels, means, covs, ev
+        seen[:, :c] = self.seen
+        self.labels, self.means, self.covs, self.evidence, self.seen = labels, means, covs, ev, seen
 
     def apply(
         self,
@@ -105,6 +109,7 @@ class AssociatedMaps:
         r: np.ndarray,
         scan: int,
         *,
+        t: float,
         hit: float,
         miss: float,
         max_range: float,
@@ -138,6 +143,7 @@ class AssociatedMaps:
             self.means, self.covs, rows, cols, c(poses, dtype=np.float64), c(z, dtype=np.float64), obs, c(r)
         )
         self.evidence[rows, cols] += hit
+        self.seen[rows, cols] = t
         # misses: landmarks of the prior in the field of view and not associated
         seen = np.zeros(prior.labels.shape, dtype=bool)
         seen[rows, kcol] = True
@@ -156,6 +162,7 @@ class AssociatedMaps:
             self.means[nr, nc], self.covs[nr, nc] = mu, cov
             self.labels[nr, nc] = new_label(scan, nr, nj, self.particles)
             self.evidence[nr, nc] = hit
+            self.seen[nr, nc] = t
         dead = (self.labels >= 0) & (self.evidence <= 0.0)
         removed = dead.sum(axis=1)
         self.labels[dead] = -1
@@ -178,11 +185,12 @@ class AssociatedMaps:
     def reorder(self, ancestors: np.ndarray) -> None:
         """Resample: particle i's map becomes a copy of particle ancestors[i]'s."""
         a = np.asarray(ancestors, dtype=np.int64)
-        self.labels, self.means, self.covs, self.evidence = (
+        self.labels, self.means, self.covs, self.evidence, self.seen = (
             self.labels[a],
             self.means[a],
             self.covs[a],
             self.evidence[a],
+            self.seen[a],
         )
 
     def particle_map(self, i: int, poses: np.ndarray | None = None, radius: float | None = None) -> dict[str, Any]:
@@ -205,7 +213,11 @@ class AssociatedMaps:
             "means": self.means.copy(),
             "covs": self.covs.copy(),
             "evidence": self.evidence.copy(),
+            "seen": self.seen.copy(),
         }
 
-    def load(self, labels: np.ndarray, means: np.ndarray, covs: np.ndarray, evidence: np.ndarray) -> None:
-        self.labels, self.means, self.covs, self.evidence = labels.copy(), means.copy(), covs.copy(), evidence.copy()
+    def load(
+        self, labels: np.ndarray, means: np.ndarray, covs: np.ndarray, evidence: np.ndarray, seen: np.ndarray
+    ) -> None:
+        self.labels, self.means, self.covs = labels.copy(), means.copy(), covs.copy()
+        self.evidence, self.seen = evidence.copy(), seen.copy()

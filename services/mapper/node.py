@@ -159,6 +159,7 @@ class MapperNode:
             "labels": self.prior.labels,
             "mean": self.prior.mean,
             "cov": self.prior.cov,
+            "seen": self.prior.seen,
             "r": self.adapter.r.copy(),
         }
 
@@ -183,6 +184,7 @@ class MapperNode:
                 scan["z"],
                 r,
                 scan["scan"],
+                t=float(scan["t"]),
                 hit=f.evidence_hit,
                 miss=f.evidence_miss,
                 max_range=sc.max_range,
@@ -370,6 +372,7 @@ class MapperNode:
                 saved.array(a, "means", "f8", m, "C", 2, sizes=sizes),
                 saved.array(a, "covs", "f8", m, "C", 2, 2, sizes=sizes),
                 saved.array(a, "evidence", "f8", m, "C", sizes=sizes),
+                saved.array(a, "seen", "f8", m, "C", sizes=sizes),
             )
             self.amaps = amaps
             self.last_poses = saved.array(st, "last_poses", "f8", m, 3)

@@ -108,6 +108,9 @@ SERIES: dict[str, tuple[str, tuple[int, int, int]]] = {
 }
 RESAMPLED = "plots/neff/resampled"
 
+EST_LANDMARKS_ML = "map/estimated_near_best"
+ASSOCIATION_STATS = ("reobserved", "new", "rejected", "removed", "landmarks")  # a map's stats, unknown association
+
 # PSO statistics in the particles message's ``stats`` -> series entity.
 PSO_STATS = {
     "pso_iterations": "plots/pso/iterations",
@@ -548,7 +551,12 @@ class RerunBridge:
         k = msg["scan"]
         self.scan = max(self.scan, k)
         self._at(k, msg["t"])
-        ids, mean, cov = msg["ids"], msg["mean"], msg["cov"]
+        mean, cov = msg["mean"], msg["cov"]
+        if msg.get("labels") is not None:  # unknown association: the best particle's landmarks near it
+            self._map_associated(msg)
+            ids = np.zeros(0, dtype=np.int64)
+        else:
+            ids = msg["ids"]
         if len(ids):
             outlines = covariance_ellipses(mean, cov)
             for i, lid in enumerate(ids):
@@ -568,6 +576,21 @@ class RerunBridge:
         if self.r_true is not None:
             self._scalar("plots/r_range/truth", math.sqrt(self.r_true[0, 0]))
             self._scalar("plots/r_bearing/truth", math.degrees(math.sqrt(self.r_true[1, 1])))
+
+    def _map_associated(self, msg: dict[str, Any]) -> None:
+        """Unknown association: the best particle's landmarks near it, as one batch (its labels change
+        with the lineage, so one entity per label would grow without bound), and the scan's
+        association counts."""
+        mean, cov = msg["mean"], msg["cov"]
+        self.rec.log(
+            EST_LANDMARKS_ML,
+            rr.Points2D(mean, colors=[ORANGE], radii=[rr.Radius.ui_points(3.0)]),
+            rr.LineStrips2D(covariance_ellipses(mean, cov) if len(mean) else [], colors=[ORANGE]),
+        )
+        for key in ASSOCIATION_STATS:
+            v = msg["stats"].get(key)
+            if isinstance(v, int) and not isinstance(v, bool):
+                self._scalar(f"plots/association/{key}", v)
 
     def _metrics(self, msg: dict[str, Any]) -> None:
         k = msg["scan"]

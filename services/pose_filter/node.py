@@ -152,7 +152,9 @@ class PoseFilterNode:
             raise RuntimeError(
                 f"map prior {prior['scan']} names landmark ids, and this pose filter runs --association ml"
             )
-        obs, assoc = pf.associate(scan["z"], prior["labels"], prior["mean"], prior["cov"], prior["r"])
+        seen = prior.get("seen")
+        age = None if seen is None else scan["t"] - seen
+        obs, assoc = pf.associate(scan["z"], prior["labels"], prior["mean"], prior["cov"], prior["r"], age)
         res = pf.update(obs, n_new=0)
         best = int(np.argmax(res.logw))
         stats = {

@@ -79,7 +79,13 @@ class PoseFilter:
 
     # -- unknown association --------------------------------------------------------------------
     def associate(
-        self, z: np.ndarray, labels: np.ndarray, mean: np.ndarray, cov: np.ndarray, r: np.ndarray
+        self,
+        z: np.ndarray,
+        labels: np.ndarray,
+        mean: np.ndarray,
+        cov: np.ndarray,
+        r: np.ndarray,
+        age: np.ndarray | None = None,
     ) -> tuple[ScanObservation, np.ndarray]:
         """Each particle's association of observations ``z`` (n, 2) with its prior landmarks
         (``labels`` (M, K), -1 padding; ``mean``, ``cov``) at its predicted pose, with the motion
@@ -99,8 +105,20 @@ class PoseFilter:
         if self.cfg.association_pose_spread:  # the particle set's spread: how far the map may be off
             _, spread = K.pose_moments(poses, W.weights(self.logw))
             pv = pv + spread
+        cov_assoc = cov
+        if age is not None and self.cfg.association_drift > 0.0:  # a landmark out of sight for long
+            drift = self.cfg.association_drift**2 * np.maximum(age, 0.0)
+            cov_assoc = cov + drift[..., None, None] * np.eye(2)
         col, _ = K.associate(
-            c(poses), c(z, dtype=np.float64), c(mean), c(cov), c(labels >= 0), c(r), c(pv), self.assoc_d2, self.new_d2
+            c(poses),
+            c(z, dtype=np.float64),
+            c(mean),
+            c(cov_assoc),
+            c(labels >= 0),
+            c(r),
+            c(pv),
+            self.assoc_d2,
+            self.new_d2,
         )
         used = col >= 0
         rows = np.arange(m)[:, None]
