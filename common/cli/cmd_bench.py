@@ -115,6 +115,13 @@ def register(sub: Any) -> None:
         help="also run the pipeline paced at FACTOR x real time (434.55 s / FACTOR of driving): if it keeps up, "
         "nothing queues and its scan-to-map latency is one scan's alone (default: not run)",
     )
+    p.add_argument(
+        "--association",
+        choices=["known", "ml"],
+        default="known",
+        help="data association of the offline and map-scaling cases (default known; ml: per-particle maximum "
+        "likelihood, whose per-scan cost must stay flat in the map's size too)",
+    )
     p.add_argument("--skip-offline", action="store_true", help="do not benchmark the offline engine")
     p.add_argument("--skip-pipeline", action="store_true", help="do not run the pipeline over Zenoh")
     p.add_argument("--skip-map-scaling", action="store_true", help="do not run the map-size scaling cases")
@@ -155,6 +162,7 @@ def options_from_args(args: argparse.Namespace) -> B.BenchOptions:
         map_particles=args.map_particles,
         in_view=args.in_view,
         quick=args.quick,
+        association=args.association,
         progress=not args.quiet,
     )
 

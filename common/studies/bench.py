@@ -63,6 +63,7 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common import bus
 from swarmslam.common.config import VARIANTS, RunConfig, load_scenario, make_filter_config
 from swarmslam.common.studies.experiment import resolve_world, single_threaded_blas
 from swarmslam.common.world import World
@@ -135,15 +136,19 @@ class Case:
 
 
 def bench_config(
-    world: str, variant: str, particles: int, loops: int | None = None, run_id: str = "bench"
+    world: str,
+    variant: str,
+    particles: int,
+    loops: int | None = None,
+    run_id: str = "bench",
+    association: str = "known",
 ) -> RunConfig:
     """The configuration of a benchmark run: scenario ``bailey`` (``loops`` laps if given), seed 1."""
     sc = load_scenario(SCENARIO)
     if loops is not None:
         sc = dataclasses.replace(sc, loops=int(loops))
-    return RunConfig(
-        run_id=run_id, seed=SEED, world=world, scenario=sc, filter=make_filter_config(variant, particles=particles)
-    )
+    fc = make_filter_config(variant, particles=particles, association=association)
+    return RunConfig(run_id=run_id, seed=SEED, world=world, scenario=sc, filter=fc)
 
 
 def peak_rss_mb() -> float:
@@ -370,6 +375,7 @@ def bench_offline(
     max_seconds: float = DEFAULT_MAX_SECONDS,
     loops: int | None = None,
     progress: bool = True,
+    association: str = "known",
 ) -> list[Case]:
     """Time the offline engine for each (variant, particles) of ``plan`` (see the module text).
 
@@ -396,7 +402,7 @@ def bench_offline(
                     case.status = "skipped"
                     case.note = f"estimated {est:.0f} s from {prev.particles} particles > --max-seconds {max_seconds:g}"
             if case.status == "ok":
-                cfg = bench_config(world, variant, m, loops)
+                cfg = bench_config(world, variant, m, loops, association=association)
                 task = {"config": cfg.to_dict(), "repeat": repeat, "budget_s": max_seconds}
                 kind, res = run_worker(_offline_worker, task, max_seconds)
                 _fill_offline(case, kind, res)
@@ -468,6 +474,7 @@ def bench_map_scaling(
     in_view: float = ROAD_IN_VIEW,
     max_seconds: float = DEFAULT_MAX_SECONDS,
     progress: bool = True,
+    association: str = "known",
 ) -> list[Case]:
     """Per-scan filter time on generated roads with each number of ``landmarks`` (see :func:`road_world`).
 
@@ -493,7 +500,7 @@ def bench_map_scaling(
                     f"estimated {est:.0f} s from {prev.extra['landmarks']} landmarks > --max-seconds {max_seconds:g}"
                 )
             else:
-                cfg = bench_config(f"road-{n}", variant, particles, loops=1)
+                cfg = bench_config(f"road-{n}", variant, particles, loops=1, association=association)
                 task = {"config": cfg.to_dict(), "landmarks": n, "in_view": in_view}
                 kind, res = run_worker(_map_worker, task, max_seconds)
                 _fill_map(case, kind, res)
@@ -559,6 +566,9 @@ class LatencyProbe:
         out = self.arrivals[topic]
 
         def cb(sample: Any) -> None:
+            tag = sample.attachment
+            if tag is not None and tag.to_bytes().startswith(bus.PROBE):  # a route probe, not a message
+                return
             out.append((time.perf_counter_ns(), sample.payload.to_bytes()))
 
         return cb
@@ -788,6 +798,7 @@ class BenchOptions:
     in_view: float = ROAD_IN_VIEW
     quick: bool = False
     progress: bool = True
+    association: str = "known"
 
 
 def run_bench(opts: BenchOptions) -> dict[str, Any]:
@@ -798,7 +809,9 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
         raise ValueError("--max-seconds must be positive")
     world, note = resolve_world(opts.world)
     t0 = time.perf_counter()
-    offline = bench_offline(world, opts.plan, opts.repeat, opts.max_seconds, opts.loops, opts.progress)
+    offline = bench_offline(
+        world, opts.plan, opts.repeat, opts.max_seconds, opts.loops, opts.progress, association=opts.association
+    )
     cases: list[Case] = []
     sim = sim_case(offline)
     if sim is not None:
@@ -835,6 +848,7 @@ def run_bench(opts: BenchOptions) -> dict[str, Any]:
             in_view=opts.in_view,
             max_seconds=opts.max_seconds,
             progress=opts.progress,
+            association=opts.association,
         )
         cases += mcases
         scaling = map_scaling_ratio(mcases)
