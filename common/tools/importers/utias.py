@@ -68,6 +68,8 @@ TICKS_PER_S = 1_000_000
 ROBOT_SUBJECTS = frozenset(range(1, 6))
 DEFAULT_MAX_TRUTH_GAP = 0.3  # s: Vicon gaps up to this long are interpolated across
 DEFAULT_ODOMETRY_DELAY = 0.2  # s: module docstring
+UTIAS_ASSOCIATION_DRIFT = 0.02  # m/√s (docs/results/association.md)
+UTIAS_EVIDENCE_MISS = 0.5
 DEFAULT_GATE = 0.999  # χ²₂ gate of the recorded configuration: about 2 % of the ranges are gross outliers
 
 Message = tuple[str, dict[str, Any]]
@@ -365,7 +367,14 @@ def import_config(
         seed=1,
         world=run.world["name"],
         scenario=dataclasses.replace(load_scenario(scenario), loops=1),
-        filter=make_filter_config("fastslam1", gate_probability=gate_probability),
+        # with --association ml: slow robots, so little drift while a landmark is out of sight, and a
+        # camera that misses landmarks in its field often, so a modest penalty for a miss
+        filter=make_filter_config(
+            "fastslam1",
+            gate_probability=gate_probability,
+            association_drift=UTIAS_ASSOCIATION_DRIFT,
+            evidence_miss=UTIAS_EVIDENCE_MISS,
+        ),
     )
 
 
