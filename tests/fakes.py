@@ -6,6 +6,13 @@ import queue
 from collections.abc import Callable
 
 
+class _NoQueries:
+    """A queryable nobody queries."""
+
+    def try_recv(self) -> None:
+        return None
+
+
 class FakeBus:
     """Bus stand-in: a scripted inbox, captured publications, no network.
 
@@ -45,6 +52,9 @@ class FakeBus:
 
     def await_routes(self, sources, timeout: float) -> None:
         pass
+
+    def declare_queryable(self, topic: str) -> _NoQueries:
+        return _NoQueries()
 
     def statuses(self) -> list[dict]:
         """Every status this bus published, decoded, in order."""
