@@ -2,7 +2,7 @@
 
 The library functions are ``common.tools.importers.utias.import_utias`` and
 ``common.tools.importers.table.import_table``; this module parses the options and prints what was
-kept and dropped.
+kept and dropped. Victoria Park: ``common.tools.importers.victoria_park.import_victoria_park``.
 """
 
 from __future__ import annotations
@@ -112,6 +112,7 @@ def register(sub: Any) -> None:
         f"(default {TABLE_MAX_TRUTH_GAP})",
     )
     t.set_defaults(func=run_table)
+    register_victoria_park(formats)
 
 
 def run_utias(args: argparse.Namespace) -> int:
@@ -178,3 +179,129 @@ def print_stats(s: ImportStats, out: str) -> None:
     ]
     for label, value in rows:
         print(f"  {label:34s} {value:>8d}")
+
+
+def register_victoria_park(formats: Any) -> None:
+    """The ``victoria-park`` subcommand (``common/tools/importers/victoria_park.py``)."""
+    from swarmslam.common.tools.importers import victoria_park as vp
+
+    v = formats.add_parser(
+        "victoria-park",
+        help="the Victoria Park dataset (Guivant and Nebot): a car among trees, a laser, GPS; no landmark ids",
+        description="Convert the Victoria Park .mat file (ut/timeUt: encoder speed and steering every 25 ms; "
+        "zt/timeZt: tree detections per laser scan; gps/timeGps) into a recording. Controls become steps of the "
+        "'ackermann' model (pose at the rear axle, encoder 0.76 m left of it, wheelbase 2.83 m), split at scan "
+        "times; each scan keeps all its detections, bearing turned to the vehicle frame (minus pi/2), ids -1 "
+        "(unknown association); the trunk diameter is not carried. GPS, with its outliers removed by a Hampel "
+        "filter, is the truth: valid only at the step nearest each fix, of the laser point (the antenna sits at "
+        "the laser), without heading. The filter starts with the laser at the first fix after the car starts "
+        "moving, heading along the first metres of the GPS track. The recording's configuration: FastSLAM 1.0, "
+        "100 particles, unknown association (ml), scenario victoria-park. See "
+        "swarmslam.common.tools.importers.victoria_park for the details.",
+    )
+    v.add_argument("file", metavar="FILE.mat", help="the dataset, e.g. <data folder>/victoria_park/VictoriaPark.mat")
+    v.add_argument("--out", required=True, metavar="FILE.mcap", help="the recording to write (its folder is created)")
+    v.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="import only the first S seconds after the first control record (default: all, 1548.6 s)",
+    )
+    rule = vp.OutlierRule()
+    v.add_argument(
+        "--outlier-window",
+        type=int,
+        default=rule.half_window,
+        metavar="N",
+        help="GPS outlier rule: the Hampel window holds N fixes on each side of a fix, within its segment "
+        f"(default {rule.half_window})",
+    )
+    v.add_argument(
+        "--outlier-sigmas",
+        type=float,
+        default=rule.sigmas,
+        metavar="K",
+        help="GPS outlier rule: a fix whose x or y is more than K robust standard deviations (1.4826 x the "
+        f"window's median absolute deviation) from the window's median is removed (default {rule.sigmas})",
+    )
+    v.add_argument(
+        "--outlier-floor",
+        type=float,
+        default=rule.floor,
+        metavar="M",
+        help="GPS outlier rule: but never for a distance under M metres; a fix alone in a dropout is removed "
+        "when it lies more than M metres beyond the laser's path length from its neighbouring fixes "
+        f"(default {rule.floor}; standing still the fixes scatter about 0.06 m)",
+    )
+    v.add_argument(
+        "--outlier-gap",
+        type=float,
+        default=rule.gap,
+        metavar="S",
+        help="GPS outlier rule: fixes more than S seconds apart lie in different segments, and no Hampel "
+        f"window spans a dropout (default {rule.gap}; GPS runs at 5 Hz)",
+    )
+    v.add_argument(
+        "--heading-distance",
+        type=float,
+        default=vp.DEFAULT_HEADING_DISTANCE,
+        metavar="M",
+        help="start rule: the start heading is the direction of the GPS track over its first M metres from the "
+        f"start fix (default {vp.DEFAULT_HEADING_DISTANCE})",
+    )
+    v.add_argument(
+        "--scenario",
+        default=vp.SCENARIO,
+        metavar="NAME",
+        help=f"noise preset recorded as the filter's configuration (default {vp.SCENARIO}; see 'swarmslam scenarios')",
+    )
+    v.add_argument(
+        "--gate",
+        type=gate_type,
+        default=GATE_OFF,
+        metavar="P|off",
+        help="chi-square measurement gate recorded in the configuration (default off: the ml association's "
+        "new-landmark threshold decides)",
+    )
+    v.set_defaults(func=run_victoria_park)
+
+
+def run_victoria_park(args: argparse.Namespace) -> int:
+    from swarmslam.common.tools.importers.victoria_park import OutlierRule, import_victoria_park
+
+    if args.heading_distance <= 0:
+        raise ValueError("--heading-distance must be positive")
+    s = import_victoria_park(
+        args.file,
+        args.out,
+        duration=args.duration,
+        outlier_rule=OutlierRule(args.outlier_window, args.outlier_sigmas, args.outlier_floor, args.outlier_gap),
+        heading_distance=args.heading_distance,
+        scenario=args.scenario,
+        gate_probability=None if args.gate == GATE_OFF else args.gate,
+    )
+    print(f"swarmslam import victoria-park: {s.duration_s:.1f} s -> {args.out}")
+    rows = [
+        ("control records", s.control_records),
+        ("control steps", s.control_steps),
+        ("  of them split at scan times", s.split_steps),
+        ("scans in the file", s.scans_in_file),
+        ("  dropped: outside the controls", s.scans_outside),
+        ("  used", s.scans),
+        ("  of them empty", s.empty_scans),
+        ("detections", s.detections),
+        ("  dropped: outside the controls", s.detections_outside),
+        ("  used", s.detections_used),
+        ("GPS fixes", s.gps_fixes),
+        ("  alone in a dropout (path-length test)", s.gps_isolated),
+        ("  removed as outliers", s.gps_outliers),
+        ("steps with a GPS fix (valid truth)", s.steps_with_truth),
+    ]
+    for label, value in rows:
+        print(f"  {label:36s} {value:>8d}")
+    print(
+        f"  start: laser at the fix of {s.start_fix_t:.3f} s ({s.start_fix[0]:.2f}, {s.start_fix[1]:.2f}), heading "
+        f"{s.start_heading_deg:.2f} deg from {s.heading_fixes} fixes up to {s.heading_fix_t:.3f} s"
+    )
+    print("  the truth is GPS at the laser, without heading: no heading figures; the filter runs with ml association")
+    return 0
