@@ -3,6 +3,10 @@
 Decoding is bounded: msgpack's own limits cap every length field, and an array's declared shape
 must match its byte count, so a hostile length cannot make the decoder allocate more than the
 message's own size.
+
+``unpack`` raises :class:`DecodeError` for what it checks (the size limit, the array header) and
+for msgpack's own errors on malformed input, nothing else: any other exception is a bug, which the
+fuzz tests (tests/test_messages.py) would report.
 """
 
 from __future__ import annotations
@@ -29,6 +33,15 @@ _MAX_NDIM = 6
 
 class DecodeError(ValueError):
     """A message that could not be decoded; the text says why."""
+
+
+class DecoderBugError(RuntimeError):
+    """An unexpected exception inside the array decoder: a bug, never a verdict on the input."""
+
+
+# what msgpack raises on malformed input: FormatError, StackError, ExtraData and its limit checks are
+# ValueErrors (invalid UTF-8 and, with strict_map_key, non-string keys too), OutOfData an UnpackException
+_MSGPACK_ERRORS = (ValueError, msgpack.exceptions.UnpackException)
 
 
 _HEADS: dict[tuple[np.dtype, tuple[int, ...]], bytes] = {}  # array header by (dtype, shape): most repeat
@@ -58,6 +71,15 @@ def _default(obj: Any) -> Any:
 
 
 def _ext_hook(code: int, data: bytes) -> Any:
+    try:
+        return _decode_ext(code, data)
+    except DecodeError:
+        raise
+    except Exception as exc:  # not a ValueError, so unpack lets it through
+        raise DecoderBugError(f"array decoder: {type(exc).__name__}: {exc}") from exc
+
+
+def _decode_ext(code: int, data: bytes) -> Any:
     if code != ARRAY_EXT:
         raise DecodeError(f"unknown msgpack extension type {code}")
     if len(data) < 2:
@@ -70,9 +92,12 @@ def _ext_hook(code: int, data: bytes) -> Any:
     shape = struct.unpack_from(f"<{ndim}I", data, 2)
     dtype = _DTYPES[dcode]
     body = memoryview(data)[2 + 4 * ndim :]
-    count = 1
+    count, extent = 1, 1
     for s in shape:
         count *= s
+        extent *= max(s, 1)  # a zero-sized array beside huge axes is still no shape numpy can make
+    if extent > MAX_MESSAGE_BYTES:
+        raise DecodeError(f"array shape {shape} is too large")
     if count * dtype.itemsize != len(body):
         raise DecodeError(f"array shape {shape} does not match its {len(body)} bytes")
     return np.frombuffer(body, dtype=dtype).reshape(shape).copy()
@@ -100,7 +125,7 @@ def unpack(data: bytes) -> Any:
             max_map_len=n,
             max_ext_len=n,
         )
-    except DecodeError:
+    except (DecodeError, DecoderBugError):
         raise
-    except Exception as exc:  # msgpack raises several unrelated types on garbage
+    except _MSGPACK_ERRORS as exc:
         raise DecodeError(f"not valid msgpack: {type(exc).__name__}: {exc}") from None

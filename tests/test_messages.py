@@ -72,7 +72,7 @@ def test_garbage_and_hostile_lengths_are_rejected():
     # an array header claiming a huge shape with few bytes behind it
     head = struct.pack("<BB2I", 0, 2, 2**31, 2**31)
     data = msgpack.packb({"seq": 0, "z": msgpack.ExtType(codec.ARRAY_EXT, head + b"\0" * 16)})
-    with pytest.raises(MessageError, match="does not match"):
+    with pytest.raises(MessageError, match="too large|does not match"):
         messages.decode("scan", data)
     with pytest.raises(MessageError, match="unknown topic"):
         messages.decode("nope", codec.pack({"seq": 0}))
@@ -114,6 +114,68 @@ def test_hostile_msgpack_never_crashes_the_decoder(obj):
 @given(st.binary(max_size=2048) | hostile.map(msgpack.packb))
 def test_fuzz_10000_cases_per_decoder(data):
     _never_crashes(data)
+
+
+# array extension payloads: a header (dtype code, ndim, dims) that may or may not match its body;
+# dims near 0, small and huge (products that overflow, zero-sized axes beside huge ones)
+dims = st.lists(st.sampled_from([0, 1, 2, 3, 7, 2**16, 2**31 - 1, 2**32 - 1]) | st.integers(0, 2**32 - 1), max_size=8)
+
+
+@st.composite
+def array_ext(draw) -> msgpack.ExtType:
+    code, shape = draw(st.integers(0, 7)), draw(dims)
+    ndim = draw(st.sampled_from([len(shape), len(shape), draw(st.integers(0, 255))]))
+    head = struct.pack(f"<BB{len(shape)}I", code, ndim % 256, *shape)
+    body = draw(st.binary(max_size=64))
+    if draw(st.booleans()) and code < 6:  # often a body that matches the header's byte count
+        itemsize = [8, 8, 4, 4, 1, 1][code]
+        count = 1
+        for d in shape:
+            count *= d
+        if count * itemsize <= 512:
+            body = draw(st.binary(min_size=count * itemsize, max_size=count * itemsize))
+    cut = draw(st.integers(0, len(head) + len(body)))
+    data = (head + body)[:cut] if draw(st.booleans()) else head + body
+    return msgpack.ExtType(draw(st.sampled_from([codec.ARRAY_EXT, codec.ARRAY_EXT, 0, 2, 127])), data)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.lists(array_ext(), min_size=1, max_size=3))
+def test_the_array_decoder_raises_decode_error_and_nothing_else(exts):
+    """codec.unpack either returns or raises DecodeError: any other exception (a DecoderBugError from
+    the array decoder included) fails the test."""
+    data = msgpack.packb({"seq": 0, **{f"a{i}": e for i, e in enumerate(exts)}})
+    with contextlib.suppress(codec.DecodeError):
+        out = codec.unpack(data)
+        for i in range(len(exts)):
+            assert isinstance(out[f"a{i}"], np.ndarray)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.sampled_from(["<f8", "<i8", "<f4", "<i4", "u1", "?"]),
+    st.lists(st.integers(0, 4), max_size=4),
+    st.randoms(use_true_random=False),
+)
+def test_arrays_round_trip_exactly(dtype, shape, rnd):
+    raw = bytes(rnd.getrandbits(8) for _ in range(int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize))
+    a = np.frombuffer(raw, dtype=dtype).reshape(shape)
+    if dtype == "?":
+        a = a.astype(bool)
+    b = codec.unpack(codec.pack({"a": a}))["a"]
+    assert b.dtype == a.dtype and b.shape == a.shape and b.tobytes() == a.tobytes()
+
+
+def test_a_bug_in_the_array_decoder_is_not_taken_for_bad_input(monkeypatch):
+    """The decoder no longer turns every exception into a DecodeError: the fuzzers can see bugs."""
+
+    def broken(code, data):
+        raise IndexError("a bug")
+
+    monkeypatch.setattr(codec, "_decode_ext", broken)
+    data = codec.pack({"a": np.zeros(3)})
+    with pytest.raises(codec.DecoderBugError, match="IndexError"):
+        codec.unpack(data)
 
 
 @settings(max_examples=200, deadline=None)
