@@ -267,6 +267,7 @@ class Launcher:
                 progress(self.statuses)
             while not self.events.empty():
                 kind, name = self.events.get()
+                self._drain_bus()  # the service's last status, sent before its token went
                 st = self.statuses.get(name, {})
                 if kind == "lost" and st.get("state") in ("done", "stopped"):
                     continue
@@ -277,20 +278,12 @@ class Launcher:
                     why = (
                         f"{name} died (liveliness lost)" if kind == "lost" else f"{name} failed: {st.get('detail', '')}"
                     )
-                    if self._may_restart(name):
-                        self._restart(name, why)
-                        continue
-                    failed.append(name)
-                    reason = reason or why
+                    reason = self._fail(name, why, failed, reason)
             for name, p in list(self.procs.items()):
                 rc = p.poll()
                 if rc is not None and rc != 0 and name not in failed and name not in self.best_effort:
-                    why = f"{name} exited with code {rc}"
-                    if self._may_restart(name):
-                        self._restart(name, why)
-                        continue
-                    failed.append(name)
-                    reason = reason or why
+                    self._drain_bus()
+                    reason = self._fail(name, f"{name} exited with code {rc}", failed, reason)
             if failed:
                 log.error("run failed: %s; stopping the other services", reason)
                 self.stop_all(exclude=failed)
@@ -304,6 +297,31 @@ class Launcher:
                 self.stop_all()
                 return RunResult(1, self.summary, [], f"timed out after {timeout} s")
             time.sleep(0.05)
+
+    def _fail(self, name: str, why: str, failed: list[str], reason: str) -> str:
+        """Record a failure of ``name`` (or restart it); return the run's reason, the first one.
+
+        A service that stopped because another vanished (the source's ``failed`` status says
+        ``service lost: [...]``) is not the culprit: the services it names are. So the run names
+        a frozen consumer, not the source that noticed it first."""
+        for culprit, text in self._culprits(name, why):
+            if culprit in failed:
+                continue
+            if culprit == name and self._may_restart(name):
+                self._restart(name, why)
+                continue
+            failed.append(culprit)
+            reason = reason or text
+        return reason
+
+    def _culprits(self, name: str, why: str) -> list[tuple[str, str]]:
+        st = self.statuses.get(name, {})
+        detail = str(st.get("detail", ""))
+        if st.get("state") == "failed" and detail.startswith("service lost: "):
+            lost = [n for n in re.findall(r"'([^']+)'", detail) if n in self.procs and n != name]
+            if lost:
+                return [(n, f"{n} lost ({name} saw its liveliness token go)") for n in lost]
+        return [(name, why)]
 
     def _may_restart(self, name: str) -> bool:
         done = sum(1 for r in self.restarts if r["service"] == name)
