@@ -391,7 +391,8 @@ def test_live_monitor_over_zenoh(tmp_path: Path, run: dict[str, Any]) -> None:
         while not up.get("monitor") and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
         assert up.get("monitor"), "the monitor did not come up"
-        time.sleep(0.3)
+        topics = ("world", "particles", "summary")
+        bus.probe(topics, {"monitor": topics}, timeout=30, live=True)  # its subscriptions have reached us
         msgs = run["msgs"]
         for topic in ("world", "particles", "summary"):
             for m in msgs[topic][:3]:

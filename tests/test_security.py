@@ -6,9 +6,10 @@ Certificates are generated in the test with openssl (skipped where it is missing
 from __future__ import annotations
 
 import argparse
+import contextlib
+import queue
 import shutil
 import subprocess
-import time
 
 import pytest
 import zenoh
@@ -16,6 +17,20 @@ import zenoh
 from swarmslam.common.bus import Bus, make_config
 from swarmslam.common.cli.busopts import bus_extra
 from swarmslam.common.runtime.launcher import free_port
+from tests.waiting import wait_until
+
+
+def _received(bus: Bus, until: bytes, timeout: float = 30.0) -> list[bytes]:
+    """Everything ``bus`` receives up to and including ``until``; TimeoutError if it never comes."""
+    got: list[bytes] = []
+
+    def arrived() -> bool:
+        with contextlib.suppress(queue.Empty):
+            got.append(bus.inbox.get(timeout=0.05)[1])
+        return until in got
+
+    wait_until(arrived, timeout, f"{until!r} to arrive")
+    return got
 
 
 def test_default_endpoints_are_loopback_only():
@@ -111,7 +126,7 @@ def test_mutual_tls_admits_only_clients_with_a_valid_certificate(pki):
         bob = Bus("sec", "bob", connect=[ep], mode="client", extra=_tls(pki, "bob"))
         bob.subscribe(["t"])
         alice = Bus("sec", "alice", connect=[ep], mode="client", extra=_tls(pki, "alice"))
-        time.sleep(0.5)
+        alice.probe(["t"], {"bob": ["t"]}, timeout=30)  # bob's subscription has reached alice
         alice.publish("t", b"hello")
         refused = 0
         for extra in (_tls(pki, None), _tls(pki, "mallory", ca="ca")):  # no client certificate; a rogue CA's
@@ -122,11 +137,8 @@ def test_mutual_tls_admits_only_clients_with_a_valid_certificate(pki):
                 continue
             intruder.publish("t", b"intrusion")
             intruder.close()
-        time.sleep(0.5)
-        got = []
-        while not bob.inbox.empty():
-            got.append(bob.inbox.get_nowait()[1])
-        assert got == [b"hello"]
+        alice.publish("t", b"bye")  # the last message: once it is in, the intruders had their chance
+        assert _received(bob, b"bye") == [b"hello", b"bye"]
         assert refused == 2, "a client without a valid certificate must not open a session"
         alice.close()
         bob.close()
@@ -142,7 +154,8 @@ def test_tls_options_must_come_together():
 
 ACL = """{ access_control: { enabled: true, default_permission: "deny",
   rules: [{ id: "runs", messages: ["put", "declare_subscriber", "liveliness_token", "declare_liveliness_subscriber"],
-            flows: ["ingress", "egress"], permission: "allow", key_exprs: ["swarmslam/allowed/**"] }],
+            flows: ["ingress", "egress"], permission: "allow",
+            key_exprs: ["swarmslam/allowed/**", "swarmslam/allowed/@live/**", "swarmslam/allowed/@handshake/**"] }],
   subjects: [{ id: "everyone" }],
   policies: [{ rules: ["runs"], subjects: ["everyone"] }] } }"""
 
@@ -158,10 +171,16 @@ def test_router_access_control_blocks_other_key_spaces(tmp_path):
             sub = Bus(run_id, "sub", connect=[ep], mode="client")
             pub = Bus(run_id, "pub", connect=[ep], mode="client")
             sub.subscribe(["t"])
-            time.sleep(0.5)
-            pub.publish("t", b"ok")
-            time.sleep(0.5)
-            got = [sub.inbox.get_nowait()[1] for _ in range(sub.inbox.qsize())]
-            assert got == expected, run_id
+            if expected:
+                pub.probe(["t"], {"sub": ["t"]}, timeout=30)  # the route is open
+                pub.publish("t", b"ok")
+                assert _received(sub, b"ok") == expected, run_id
+            else:  # denied: not even a probe gets through, however long it is repeated
+                with pytest.raises(TimeoutError, match="no route"):
+                    pub.probe(["t"], {"sub": ["t"]}, timeout=3)
+                pub.publish("t", b"ok")
+                with pytest.raises(TimeoutError):  # a second of probes behind it: "ok" had its time
+                    pub.probe(["t"], {"sub": ["t"]}, timeout=1)
+                assert sub.inbox.empty(), run_id
             pub.close()
             sub.close()
