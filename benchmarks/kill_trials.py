@@ -51,8 +51,11 @@ def trial(service: str, out: Path, rate: float, rng: random.Random) -> dict:
         raise
     deadline = time.monotonic() + 60
     mcap = out / "run.mcap"
-    while time.monotonic() < deadline and not (mcap.exists() and mcap.stat().st_size > 50_000):
-        time.sleep(0.05)  # the run is under way once the recorder has flushed data
+    while not (mcap.exists() and mcap.stat().st_size > 50_000):  # under way once the recorder has flushed data
+        if time.monotonic() > deadline:
+            p.kill()
+            raise TimeoutError(f"{out}: no data recorded within 60 s")
+        time.sleep(0.05)
     delay = rng.uniform(1.0, 6.0)
     time.sleep(delay)
     target.send_signal(signal.SIGKILL)

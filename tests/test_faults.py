@@ -153,16 +153,27 @@ def test_a_killed_service_stops_the_run_and_is_named(tmp_path, service):
     assert rec.topics().get("control", 0) > 100
 
 
-def test_bad_world_fails_before_anything_starts(tmp_path):
+@pytest.mark.parametrize("case", ["world", "config"])
+def test_a_bad_argument_fails_before_anything_starts(tmp_path, case):
+    from swarmslam.common.config import RunConfig
+
     out = tmp_path / "never"
+    if case == "world":
+        args = ["--world", "missing.json"]
+        message = "world file 'missing.json' not found: give a .mat or .json path, or one of default, small"
+    else:  # a --config file the options never see: its filter settings are checked all the same
+        cfg = RunConfig().to_dict()
+        cfg["filter"]["sampler"] = "bogus"
+        (tmp_path / "bad.json").write_text(json.dumps(cfg))
+        args, message = ["--config", str(tmp_path / "bad.json")], "unknown sampler 'bogus'"
     t0 = time.monotonic()
     bad = subprocess.run(
-        [sys.executable, "-m", "swarmslam.common.cli.main", "run", "--world", "missing.json", "--out", str(out)],
+        [sys.executable, "-m", "swarmslam.common.cli.main", "run", *args, "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=60,
     )
     assert bad.returncode in (1, 2)
-    assert "world file 'missing.json' not found: give a .mat or .json path, or one of default, small" in bad.stderr
+    assert message in bad.stderr, bad.stderr
     assert not out.exists(), "a refused run must leave no folder"
     assert time.monotonic() - t0 < 30, "refused only after services started"

@@ -147,3 +147,27 @@ def test_replay_on_the_bus_reproduces_every_output(small_world, tmp_path):
     assert p.returncode == 0, text
     d = diff_recordings(run / "run.mcap", tmp_path / "other" / "run.mcap")
     assert not d.identical and d.first is not None
+
+
+def test_the_last_error_line_of_a_service_log(tmp_path):
+    from swarmslam.common.runtime.launcher import last_error_line
+
+    log = tmp_path / "sim.log"
+    log.write_text(
+        "2026-01-01 00:00:00,000 swarmslam.service INFO sim ready\n"
+        "Traceback (most recent call last):\n"
+        '  File "x.py", line 1, in <module>\n'
+        "ValueError: scenario 'x': set both sigma_displacement and sigma_turn_deg, or neither\n"
+    )
+    assert (
+        last_error_line(log) == "ValueError: scenario 'x': set both sigma_displacement and sigma_turn_deg, or neither"
+    )
+    log.write_text(
+        "2026-01-01 00:00:00,000 swarmslam.service ERROR mapper: lost messages: {'scan': 2}\n"
+        "2026-01-01 00:00:00,100 swarmslam.service INFO mapper: signal 15, stopping\n"
+    )
+    assert last_error_line(log).endswith("ERROR mapper: lost messages: {'scan': 2}")
+    log.write_text("swarmslam sim: error: world file 'w.json' not found: give a .mat or .json path\n")
+    assert "world file 'w.json' not found" in last_error_line(log)
+    log.write_text("2026-01-01 00:00:00,000 swarmslam.service INFO all well\n")
+    assert last_error_line(log) is None and last_error_line(tmp_path / "absent.log") is None

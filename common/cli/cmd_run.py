@@ -154,6 +154,9 @@ def preflight(cfg) -> None:
 
     fields = dataclasses.asdict(cfg.filter)
     make_filter_config(fields.pop("variant"), **fields)
+    sc = cfg.scenario
+    for covariance in (sc.q_true, sc.r_true, sc.q_filter, sc.q_rate, sc.r_filter):
+        covariance()  # a scenario's noise settings are checked where they are used
     load_world(cfg.world)
 
 
