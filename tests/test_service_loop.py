@@ -3,6 +3,8 @@ the service keeps running and still produces the right outputs."""
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -108,6 +110,17 @@ def _published(bus: FakeBus) -> dict[str, list[bytes]]:
     return outs
 
 
+def _within(timeout: float, fn, *args, **kw):
+    """``fn(*args, **kw)`` in a thread; its result, or a failure if it has not returned in ``timeout`` s
+    (a service that waits forever for input it will never get is a failing test, not a hung one)."""
+    out: list = []
+    t = threading.Thread(target=lambda: out.append(fn(*args, **kw)), daemon=True)
+    t.start()
+    t.join(timeout)
+    assert out, f"{getattr(fn, '__name__', fn)} did not return within {timeout:g} s"
+    return out[0]
+
+
 def _without(items, topic: str, seq: int) -> list[tuple[str, bytes]]:
     """``items`` less the message ``seq`` of ``topic``: a lost message."""
     out = [(t, d) for t, d in items if not (t == topic and codec.unpack(d)["seq"] == seq)]
@@ -131,7 +144,7 @@ def test_a_sequence_gap_fails_the_service_naming_the_topic(stream, service):
     topic = GAPS[service]
     items = _without([it for it in stream if it[0] in node.inputs], topic, 20)
     bus = FakeBus(items)
-    assert serve_node(node, bus) == 1
+    assert _within(60, serve_node, node, bus) == 1
     final = bus.statuses()[-1]
     assert final["state"] == "failed" and f"'{topic}': 1" in final["detail"], final
 
@@ -140,7 +153,7 @@ def test_a_sequence_gap_fails_the_recorder_naming_the_topic(stream, tmp_path):
     from swarmslam.services.recorder.service import serve_recorder
 
     bus = FakeBus(_without(stream, "scan", 3))
-    assert serve_recorder(bus, tmp_path / "r.mcap", {}, ["sim"]) == 1
+    assert _within(60, serve_recorder, bus, tmp_path / "r.mcap", {}, ["sim"]) == 1
     final = bus.statuses()[-1]
     assert final["state"] == "failed" and "'scan': 1" in final["detail"], final
     assert read_recording(tmp_path / "r.mcap").topics()["scan"] == 4  # scans 0-2 and 4: the file ends complete
@@ -153,7 +166,7 @@ def test_a_gap_on_the_flow_topic_fails_the_source(stream):
 
     metrics = [it for it in stream if it[0] == "metrics"]
     bus = FakeBus([metrics[0], metrics[2]], alive=("evaluator",))
-    assert serve_sim(SimNode(CFG, load_world("small")), bus, ["evaluator"], window=0) == 1
+    assert _within(60, serve_sim, SimNode(CFG, load_world("small")), bus, ["evaluator"], window=0) == 1
     final = bus.statuses()[-1]
     assert final["state"] == "failed" and "'metrics': 1" in final["detail"], final
     assert bus.probes, "the source probed its routes before publishing"
@@ -178,7 +191,7 @@ def test_the_monitor_counts_gaps_and_drops_and_goes_on(stream):
     node = MonitorNode(_Bridge())
     bus = FakeBus(_without([it for it in stream if it[0] in node.inputs], "pose", 100), lossy=True)
     bus.dropped = 7  # what a lossy inbox reports: it dropped its oldest to make room
-    assert serve_node(node, bus) == 0
+    assert _within(60, serve_node, node, bus) == 0
     final = bus.statuses()[-1]
     assert final["state"] == "done"
     assert final["counters"]["lost"] == {"pose": 1} and final["counters"]["dropped"] == 7
