@@ -32,7 +32,7 @@ pytestmark = pytest.mark.zenoh
 
 SEED = 7
 PARTICLES = 10
-LEASE_MS = 3000  # shortened so that a freeze outlasts the lease within a short test
+LEASE_S = 10.0  # Zenoh's default lease, which a freeze must outlast to be declared dead
 SMALL_BUFFERS = ["--zenoh", "transport/link/tcp/so_sndbuf=16384", "--zenoh", "transport/link/tcp/so_rcvbuf=16384"]
 
 
@@ -91,21 +91,24 @@ def test_killed_monitor_changes_no_output_byte(tmp_path):
 
 
 def test_monitor_frozen_past_the_lease_changes_no_output_byte(tmp_path):
-    """SIGSTOP the monitor for twice the (shortened) lease while the run goes on: its link is declared
-    dead meanwhile; the run neither waits for it nor stops."""
+    """SIGSTOP the monitor past the lease while the run goes on at --rate max, with socket buffers
+    too small to hold the freeze's data: a monitor on the lossless keys would hold the simulator back
+    at once and be declared dead at the lease. On the DROP copies the simulator is never held, the
+    run neither waits for the monitor nor stops, and every output byte stands."""
     out = tmp_path / "stopmon"
-    p = start(out, 2, "--rate", "10", "--lease-ms", str(LEASE_MS), "--save-rrd", str(tmp_path / "view.rrd"))
+    p = start(out, 8, *SMALL_BUFFERS, "--save-rrd", str(tmp_path / "view.rrd"))
     mon = find_service(p.pid, "monitor", timeout=90)
     sim = mid_run(p, out)
     os.kill(mon.pid, signal.SIGSTOP)
     try:
-        time.sleep(2 * LEASE_MS / 1000)  # the fault itself: a freeze of a fixed length
+        time.sleep(LEASE_S + 2)  # the fault itself: a freeze of a fixed length, past the lease
         assert sim.is_running(), "the run ended before the lease expired: the test proves nothing"
     finally:
         os.kill(mon.pid, signal.SIGCONT)
     text = finish(p)
     assert p.returncode == 0, text
-    assert_complete_and_identical(out, text, 2)
+    s = assert_complete_and_identical(out, text, 8)
+    assert s["source_stalls"]["longest_s"] < 1.0, s["source_stalls"]
 
 
 def test_frozen_recorder_pauses_the_simulator_and_loses_nothing(tmp_path):
