@@ -199,6 +199,8 @@ class Bus:
         self.blocked_s = 0.0  # time spent in puts held back by a full queue (back-pressure)
         self.blocked_max_s = 0.0
         self.blocked_puts = 0
+        self.live_blocked_s = 0.0  # the same for the best-effort copies (DROP: should stay near 0)
+        self.live_blocked_max_s = 0.0
         self._publishers: dict[str, Any] = {}
         self._live: dict[str, _LivePublisher] = {}
         self._subscribers: list[Any] = []
@@ -236,7 +238,12 @@ class Bus:
             self.blocked_s += took
             self.blocked_puts += 1
             self.blocked_max_s = max(self.blocked_max_s, took)
+        t0 = time.monotonic()
         self._live[topic].put(data)
+        took = time.monotonic() - t0
+        if took > BLOCKED_S:
+            self.live_blocked_s += took
+            self.live_blocked_max_s = max(self.live_blocked_max_s, took)
 
     # -- subscribing --------------------------------------------------------------------------
     def subscribe(self, topics: Iterable[str]) -> None:

@@ -173,6 +173,11 @@ class Service:
                 "longest_s": round(bus.blocked_max_s, 3),
                 "puts": bus.blocked_puts,
             }
+        if getattr(bus, "live_blocked_s", 0.0):
+            out["live_blocked"] = {
+                "seconds": round(bus.live_blocked_s, 3),
+                "longest_s": round(bus.live_blocked_max_s, 3),
+            }
         if getattr(bus, "lossy", False):
             out["dropped"] = bus.dropped
         if self.stalls is not None:
