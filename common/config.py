@@ -177,6 +177,10 @@ class RunConfig:
         fc = dict(d.get("filter", {}))
         if "r_floor_sigma" in fc:
             fc["r_floor_sigma"] = tuple(fc["r_floor_sigma"])
+        for name, given, kind in (("scenario", sc, Scenario), ("filter", fc, FilterConfig)):
+            unknown = sorted(set(given) - {f.name for f in dataclasses.fields(kind)})
+            if unknown:
+                raise ValueError(f"configuration: unknown {name} field(s) {', '.join(unknown)}")
         return cls(
             run_id=str(d.get("run_id", "run")),
             seed=int(d.get("seed", 1)),

@@ -223,3 +223,36 @@ def test_hostile_input_over_the_bus_is_rejected_counted_and_harmless(stream, ser
     final = bus.statuses()[-1]
     assert final["state"] == "done"
     assert sum(final["counters"]["rejected"].values()) == len(hostile) + 1, final["counters"]["rejected"]
+
+
+def test_evaluator_refuses_particles_of_another_run_size():
+    """A particles message whose particle count is not the run's is an input error, not a silent score."""
+    import pytest as _pytest
+
+    from swarmslam.common.config import RunConfig, make_filter_config
+    from swarmslam.common.node import InputError
+    from swarmslam.services.evaluator.node import EvaluatorNode
+
+    node = EvaluatorNode(RunConfig(world="small", filter=make_filter_config("fastslam1", particles=5)))
+    msg = {
+        "scan": 0,
+        "step": 8,
+        "t": 0.2,
+        "poses": np.zeros((4, 3)),
+        "logw": np.zeros(4),
+        "ancestors": np.arange(4),
+        "resampled": False,
+        "neff": 4.0,
+        "stats": {},
+    }
+    with _pytest.raises(InputError, match="4 particles"):
+        node.handle("particles", msg)
+
+
+def test_config_with_unknown_fields_is_a_clear_error():
+    import pytest as _pytest
+
+    from swarmslam.common.config import RunConfig
+
+    with _pytest.raises(ValueError, match="unknown scenario field"):
+        RunConfig.from_dict({"scenario": {"no_such_field": 1}})

@@ -103,6 +103,10 @@ class EvaluatorNode:
             self.final_chunks[msg["chunk"]] = msg
             self.final_count = msg["chunks"]
         elif topic == "particles":
+            if len(msg["poses"]) != self.cfg.filter.particles:
+                raise InputError(
+                    f"particles message has {len(msg['poses'])} particles, this evaluator runs {self.cfg.filter.particles}"
+                )
             if self.ml and msg.get("assoc") is not None:
                 best = int(np.argmax(msg["logw"]))
                 self._score(msg["scan"], assoc=(best, msg["assoc"][best]))
