@@ -293,7 +293,7 @@ def run_victoria_park(args: argparse.Namespace) -> int:
         ("  dropped: outside the controls", s.detections_outside),
         ("  used", s.detections_used),
         ("GPS fixes", s.gps_fixes),
-        ("  alone in a dropout (path-length test)", s.gps_isolated),
+        ("  alone in a dropout (reach test)", s.gps_isolated),
         ("  removed as outliers", s.gps_outliers),
         ("steps with a GPS fix (valid truth)", s.steps_with_truth),
     ]
