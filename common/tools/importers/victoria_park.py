@@ -39,9 +39,9 @@ exactly; message times ``t`` are seconds since the first control record.
   the GPS noise), with pose (x, y, 0). Every other step carries ``valid`` False and a placeholder,
   the last valid fix (the start fix before the first). The evaluator so scores the laser point at
   the GPS times only.
-- **GPS outliers.** A rule on the fixes alone (and the encoder), fixed in this code before any
-  filter result was seen, and revised once, on GPS alone, after a test showed the first version's
-  blind spot (docs/results/victoria_park.md). The fixes fall into segments: consecutive fixes at
+- **GPS outliers.** A rule on the fixes and the encoder alone, fixed in this code before any
+  filter result was seen, and revised once, on the same data alone, after a test showed the first
+  version's blind spot (docs/results/victoria_park.md). The fixes fall into segments: consecutive fixes at
   most ``gap`` seconds apart (GPS runs at 5 Hz; a longer gap is a dropout). Inside a segment, a
   Hampel filter on x and on y: over the window of ``half_window`` fixes on each side, cut at the
   segment's ends, the fix included, a fix whose x or y is farther from the window's median than
