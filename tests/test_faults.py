@@ -9,6 +9,7 @@ the simulator process is still running when the signal is sent.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -36,10 +37,33 @@ LEASE_S = 10.0  # Zenoh's default lease, which a freeze must outlast to be decla
 SMALL_BUFFERS = ["--zenoh", "transport/link/tcp/so_sndbuf=16384", "--zenoh", "transport/link/tcp/so_rcvbuf=16384"]
 
 
+STARTED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_run_outlives_its_test():
+    """A test that fails half-way must not leave its run (launcher and services) loading the machine
+    and the loopback for the tests after it."""
+    yield
+    while STARTED:
+        p = STARTED.pop()
+        if p.poll() is None:
+            try:
+                procs = [*psutil.Process(p.pid).children(recursive=True), psutil.Process(p.pid)]
+            except psutil.NoSuchProcess:
+                procs = []
+            for q in procs:
+                with contextlib.suppress(psutil.Error):
+                    q.kill()
+            p.wait(timeout=30)
+
+
 def start(out: Path, loops: int, *extra: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "swarmslam.common.cli.main", "run", "--world", "small", "--loops", str(loops)]
     cmd += ["--particles", str(PARTICLES), "--seed", str(SEED), "--out", str(out), "--quiet", "--run", out.name]
-    return subprocess.Popen([*cmd, *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    p = subprocess.Popen([*cmd, *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    STARTED.append(p)
+    return p
 
 
 def mid_run(p: subprocess.Popen, out: Path, size: int = 60_000) -> psutil.Process:
@@ -96,7 +120,8 @@ def test_monitor_frozen_past_the_lease_changes_no_output_byte(tmp_path):
     at once and be declared dead at the lease. On the DROP copies the simulator is never held, the
     run neither waits for the monitor nor stops, and every output byte stands."""
     out = tmp_path / "stopmon"
-    p = start(out, 8, *SMALL_BUFFERS, "--save-rrd", str(tmp_path / "view.rrd"))
+    loops = 16  # long enough to outlast the freeze on an idle machine too (8 laps did not)
+    p = start(out, loops, *SMALL_BUFFERS, "--save-rrd", str(tmp_path / "view.rrd"))
     mon = find_service(p.pid, "monitor", timeout=90)
     sim = mid_run(p, out)
     os.kill(mon.pid, signal.SIGSTOP)
@@ -107,7 +132,7 @@ def test_monitor_frozen_past_the_lease_changes_no_output_byte(tmp_path):
         os.kill(mon.pid, signal.SIGCONT)
     text = finish(p)
     assert p.returncode == 0, text
-    s = assert_complete_and_identical(out, text, 8)
+    s = assert_complete_and_identical(out, text, loops)
     assert s["source_stalls"]["longest_s"] < 1.0, s["source_stalls"]
 
 
