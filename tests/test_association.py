@@ -101,7 +101,18 @@ def new_maps(m: int = 2) -> AssociatedMaps:
     z = measure(np.zeros(3), np.array([[10.0, 0.0], [10.0, 5.0]]))
     prior = maps.prior(poses, 33.0)
     maps.apply(
-        prior, np.full((m, 2), NEW), poses, z, R, 0, t=0.0, hit=1.0, miss=0.5, max_range=30.0, fov_deg=180.0, view_margin=1.0
+        prior,
+        np.full((m, 2), NEW),
+        poses,
+        z,
+        R,
+        0,
+        t=0.0,
+        hit=1.0,
+        miss=0.5,
+        max_range=30.0,
+        fov_deg=180.0,
+        view_margin=1.0,
     )
     return maps
 
@@ -116,7 +127,9 @@ def test_the_mapper_applies_exactly_the_published_association():
     z = measure(np.zeros(3), np.array([[10.1, 0.0]]))
     # particle 0 associates with its first landmark, particle 1 calls the observation new
     assoc = np.array([[labels[0, 0]], [NEW]])
-    out = maps.apply(prior, assoc, poses, z, R, 1, t=0.0, hit=1.0, miss=0.5, max_range=30.0, fov_deg=180.0, view_margin=1.0)
+    out = maps.apply(
+        prior, assoc, poses, z, R, 1, t=0.0, hit=1.0, miss=0.5, max_range=30.0, fov_deg=180.0, view_margin=1.0
+    )
     assert out.rows.tolist() == [0] and out.associated.tolist() == [1, 0] and out.new.tolist() == [0, 1]
     moved = np.any(maps.means[:, :2] != before[:, :2], axis=-1)
     assert moved.tolist() == [[True, False], [False, False]]  # only the named pair was updated
