@@ -173,6 +173,16 @@ def _mahalanobis(v0: float, v1: float, s00: float, s01: float, s10: float, s11: 
 LOG_2PI = math.log(2.0 * math.pi)
 
 
+@njit(cache=True, inline="always")
+def _scan_term(pose: np.ndarray, zq: np.ndarray, lm: np.ndarray, c: np.ndarray, r: np.ndarray, gate: float):
+    """One (pose, landmark) pair's capped d² (the fitness term) and log-likelihood term (eqs. 27, 31)."""
+    t = _innovation(pose, zq, lm, c, r)
+    d2, det, _, _, _, _ = _mahalanobis(t[0], t[1], t[10], t[11], t[12], t[13])
+    if d2 > gate:
+        d2 = gate
+    return d2, -0.5 * d2 - LOG_2PI - 0.5 * math.log(det)
+
+
 @njit(cache=True)
 def scan_terms(
     poses: np.ndarray, z: np.ndarray, mean: np.ndarray, cov: np.ndarray, r: np.ndarray, gate: float
@@ -189,12 +199,9 @@ def scan_terms(
     for i in range(n):
         j = i % m
         for q in range(k):
-            t = _innovation(poses[i], z[q], mean[j, q], cov[j, q], r)
-            d2, det, _, _, _, _ = _mahalanobis(t[0], t[1], t[10], t[11], t[12], t[13])
-            if d2 > gate:
-                d2 = gate
+            d2, term = _scan_term(poses[i], z[q], mean[j, q], cov[j, q], r, gate)
             fit[i] += d2
-            ll[i] += -0.5 * d2 - LOG_2PI - 0.5 * math.log(det)
+            ll[i] += term
     return fit, ll
 
 
@@ -493,12 +500,9 @@ def scan_terms_associated(
             if not used[j, q]:
                 ll[i] += logp0
                 continue
-            t = _innovation(poses[i], z[q], mean[j, q], cov[j, q], r)
-            d2, det, _, _, _, _ = _mahalanobis(t[0], t[1], t[10], t[11], t[12], t[13])
-            if d2 > gate:
-                d2 = gate
+            d2, term = _scan_term(poses[i], z[q], mean[j, q], cov[j, q], r, gate)
             fit[i] += d2
-            ll[i] += -0.5 * d2 - LOG_2PI - 0.5 * math.log(det)
+            ll[i] += term
     return fit, ll
 
 

@@ -26,7 +26,7 @@ from swarmslam.common.messages import keyframe_topic
 from swarmslam.common.models import MOTION_MODELS, MotionModel
 from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
 from swarmslam.services.pose_filter.likelihood import ScanObservation
-from swarmslam.services.pose_filter.step import PoseFilter, pose_estimate
+from swarmslam.services.pose_filter.step import PoseFilter, ScanResult, pose_estimate
 
 
 class PoseFilterNode:
@@ -130,19 +130,10 @@ class PoseFilterNode:
             raise RuntimeError(f"map prior {prior['scan']} names landmark {missing[0]} that the scan does not hold")
         obs = ScanObservation(scan["z"][rows], prior["mean"], prior["cov"], prior["r"])
         res = pf.update(obs, n_new=len(scan["ids"]) - len(rows))
-        est = pose_estimate(res.poses, res.logw)
-        particles = {
-            "scan": scan["scan"],
-            "step": scan["step"],
-            "t": scan["t"],
-            "poses": res.poses,
-            "logw": res.logw,
-            "ancestors": res.ancestors,
-            "resampled": res.resampled,
-            "neff": res.neff,
-            "stats": res.stats,
-        }
-        return [("particles", particles), self._pose(c, est)]
+        return [
+            ("particles", particles_message(scan, res, res.stats)),
+            self._pose(c, pose_estimate(res.poses, res.logw)),
+        ]
 
     def _ml_scan(self, c: dict[str, Any], scan: dict[str, Any], prior: dict[str, Any]) -> list[Output]:
         """A scan with unknown association: each particle associates, then samples and weights."""
@@ -163,18 +154,7 @@ class PoseFilterNode:
             "new": int(np.sum(assoc[best] == NEW)),
             "rejected": int(np.sum(assoc[best] == REJECTED)),
         }
-        particles = {
-            "scan": scan["scan"],
-            "step": scan["step"],
-            "t": scan["t"],
-            "poses": res.poses,
-            "logw": res.logw,
-            "ancestors": res.ancestors,
-            "resampled": res.resampled,
-            "neff": res.neff,
-            "stats": stats,
-            "assoc": assoc,
-        }
+        particles = {**particles_message(scan, res, stats), "assoc": assoc}
         return [("particles", particles), self._pose(c, pose_estimate(res.poses, res.logw))]
 
     # -- keyframes ----------------------------------------------------------------------------
@@ -219,6 +199,21 @@ class PoseFilterNode:
         self.controls, self.scans, self.priors = {}, {}, {}
         self.consumed, self.sent = resumed_counts(keyframe, self)
         return dict(self.sent)
+
+
+def particles_message(scan: dict[str, Any], res: ScanResult, stats: dict[str, Any]) -> dict[str, Any]:
+    """The ``particles`` payload of a scan's result (without ``assoc``)."""
+    return {
+        "scan": scan["scan"],
+        "step": scan["step"],
+        "t": scan["t"],
+        "poses": res.poses,
+        "logw": res.logw,
+        "ancestors": res.ancestors,
+        "resampled": res.resampled,
+        "neff": res.neff,
+        "stats": stats,
+    }
 
 
 def scan_rows(scan_ids: np.ndarray, prior_ids: np.ndarray) -> np.ndarray | None:

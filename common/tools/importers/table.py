@@ -30,9 +30,7 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common.config import FilterConfig, RunConfig, Scenario, make_filter_config
-from swarmslam.common.messages import validate
-from swarmslam.common.node import Stamper
-from swarmslam.common.tools.importers.utias import TICKS_PER_S, interpolate_truth, to_ticks
+from swarmslam.common.tools.importers.utias import TICKS_PER_S, interpolate_truth, stamped, to_ticks
 
 ROBOT_FILES = ("robot.yaml", "robot.yml", "robot.json")
 DEFAULT_MAX_TRUTH_GAP = 1.0  # s: truth samples up to this far apart are interpolated across
@@ -360,13 +358,6 @@ def import_config(run: TableRun, robot: dict[str, Any]) -> RunConfig:
         scenario=scenario,
         filter=make_filter_config(str(robot.get("variant", "fastslam1")), **overrides),
     )
-
-
-def stamped(run: TableRun) -> Iterator[Message]:
-    """The run's messages with sequence numbers, each checked against its topic's schema."""
-    st = Stamper()
-    for topic, payload in run.messages():
-        yield topic, validate(topic, st.stamp(topic, payload))
 
 
 def import_table(

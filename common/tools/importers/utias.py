@@ -378,8 +378,9 @@ def import_config(
     )
 
 
-def stamped(run: ImportedRun) -> Iterator[Message]:
-    """The run's messages with sequence numbers, each checked against its topic's schema."""
+def stamped(run: Any) -> Iterator[Message]:
+    """The messages of an imported run (anything with ``messages()``: this module's, the table
+    importer's, Victoria Park's) with sequence numbers, each checked against its topic's schema."""
     st = Stamper()
     for topic, payload in run.messages():
         yield topic, validate(topic, st.stamp(topic, payload))
