@@ -22,6 +22,7 @@ from swarmslam.common.messages import OUTPUT_TOPICS
 from swarmslam.common.recording import read_recording
 from swarmslam.common.tools.offline import run_offline
 from tests.conftest import short_config
+from tests.waiting import wait_for_data
 
 HOSTS = {"sim": 2, "pose_filter": 3, "mapper": 4, "evaluator": 5, "recorder": 6}
 ROUTER = "10.203.0.1"
@@ -125,7 +126,8 @@ def test_cut_link_is_detected_and_reported(network, tmp_path):
     cfg = short_config("small", "fastslam1", particles=8, seed=12)
     procs, logs = _launch(names, tmp_path, cfg, "3")
     try:
-        time.sleep(6.0)
+        wait_for_data(tmp_path, 30_000, timeout=120)  # mid-run, however long the start-up took
+        print(f"cut at {(tmp_path / 'run.mcap').stat().st_size} bytes")
         assert procs["sim"].poll() is None, (tmp_path / "sim.log").read_text()
         _ip("-n", names["router"], "link", "set", f"r{tag}{HOSTS['mapper']}", "down")
         t_cut = time.monotonic()

@@ -82,10 +82,12 @@ bus.close()
 @pytest.mark.zenoh
 def test_a_slow_lossless_consumer_back_pressures_the_publisher_at_bounded_memory():
     """The consumer is its own process (two sessions in one process do not back-pressure each
-    other): its callbacks wait on a full 256 KiB inbox, Zenoh stops reading the link, the
-    publisher's BLOCK puts wait once the link's buffers (a few MB on loopback) are full; 24 MB go
-    through without loss and the inbox never holds more than its bound."""
-    bound, size, n = 256 * 1024, 4096, 6000
+    other): its callbacks wait on a full 256 KiB inbox, Zenoh stops reading the link, and the
+    publisher's BLOCK puts wait once the transport's buffers are full. Measured here, those hold
+    between 0.5 and 18 MB (the kernel's loopback buffers autotune up to tens of MB), so 64 MB are
+    sent: without back-pressure all of it would be out. Every message arrives, in order, and the
+    inbox never holds more than its bound."""
+    bound, size, n = 256 * 1024, 4096, 16000
     ep = f"tcp/127.0.0.1:{free_port()}"
     pub = Bus("slow", "sim", listen=[ep])
     args = [ep, str(bound), str(n)]
