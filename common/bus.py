@@ -380,16 +380,23 @@ class Bus:
         tok = self.session.liveliness().declare_token(key(self.run_id, f"alive/{name or self.service}"))
         self._tokens.append(tok)
 
-    def watch_alive(self, on_change: Callable[[str, bool], None]) -> None:
-        """Call ``on_change(service, alive)`` for every liveliness token of the run (with history)."""
-        prefix = key(self.run_id, "alive/")
+    def declare_starting(self) -> None:
+        """Declare ``swarmslam/<run>/starting/<service>`` while the process loads (and, on a fresh
+        install, compiles) before it can be ready: the source then waits for it without a deadline."""
+        tok = self.session.liveliness().declare_token(key(self.run_id, f"starting/{self.service}"))
+        self._tokens.append(tok)
+
+    def watch_alive(self, on_change: Callable[[str, bool], None], kind: str = "alive") -> None:
+        """Call ``on_change(service, present)`` for every ``kind`` token of the run (``alive`` or
+        ``starting``), with history."""
+        prefix = key(self.run_id, f"{kind}/")
 
         def cb(sample: zenoh.Sample) -> None:
             name = str(sample.key_expr)[len(prefix) :]
             on_change(name, sample.kind == zenoh.SampleKind.PUT)
 
         self._subscribers.append(
-            self.session.liveliness().declare_subscriber(key(self.run_id, "alive/*"), cb, history=True)
+            self.session.liveliness().declare_subscriber(key(self.run_id, f"{kind}/*"), cb, history=True)
         )
 
     def alive_services(self, timeout: float = 5.0) -> set[str]:

@@ -135,19 +135,20 @@ def start(name: str, args: argparse.Namespace) -> int:
             return serve_recorder(bus, path, provenance(cfg.to_dict(), "swarmslam record"), expect)
         finally:
             bus.close()
-    if name == "pose-filter":
-        from swarmslam.services.pose_filter.node import PoseFilterNode as Node
-    elif name == "mapper":
-        from swarmslam.services.mapper.node import MapperNode as Node
-    else:
-        from swarmslam.services.evaluator.node import EvaluatorNode as Node
-    node = Node(cfg)
-    if name in ("pose-filter", "mapper"):
-        from swarmslam.common import kernels
-
-        kernels.warm_up()  # load the compiled kernels now, not at the first scan
-    bus = open_bus(args, cfg.run_id, node.name)
+    bus = open_bus(args, cfg.run_id, name.replace("-", "_"))
+    bus.declare_starting()  # the source waits while this service loads or compiles its kernels
     try:
+        if name == "pose-filter":
+            from swarmslam.services.pose_filter.node import PoseFilterNode as Node
+        elif name == "mapper":
+            from swarmslam.services.mapper.node import MapperNode as Node
+        else:
+            from swarmslam.services.evaluator.node import EvaluatorNode as Node
+        node = Node(cfg)
+        if name in ("pose-filter", "mapper"):
+            from swarmslam.common import kernels
+
+            kernels.warm_up()  # load the compiled kernels now, not at the first scan
         return service.serve_node(node, bus, resume=history_source(getattr(args, "resume", None), node, bus))
     finally:
         bus.close()

@@ -9,6 +9,7 @@ and writes ``summary.json`` beside the recording.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ from typing import Any
 
 from swarmslam.common import topology
 from swarmslam.common.config import RunConfig
+from swarmslam.common.runtime import compile_cache
 from swarmslam.common.runtime.launcher import Launcher, finish_summary, last_error_line, scan_progress
 
 RECORDING_NAME = "run.mcap"
@@ -42,6 +44,35 @@ class PipelineResult:
     @property
     def ok(self) -> bool:
         return self.code == 0 and self.lost == 0
+
+
+def compile_first(cfg: RunConfig, progress: bool) -> float:
+    """Compile the configuration's kernels before any service starts, if they are not cached yet,
+    with a progress line naming each kernel (a fresh install's first run: about 30 s on 2 cores)."""
+    from tqdm import tqdm
+
+    if compile_cache.is_compiled(cfg):
+        return 0.0
+    if progress:
+        print(
+            f"compiling kernels for {cfg.filter.variant} (once per install, about 30 s on 2 idle cores;"
+            f" cached in {compile_cache.cache_root()})",
+            file=sys.stderr,
+            flush=True,
+        )
+    bar = tqdm(desc="compiling", unit="kernel", dynamic_ncols=True, disable=not progress, leave=False)
+
+    def report(name: str) -> None:
+        bar.set_postfix_str(name, refresh=False)
+        bar.update(1)
+
+    try:
+        took = compile_cache.ensure_compiled(cfg, report)
+    finally:
+        bar.close()
+    if progress:
+        print(f"compiled {bar.n} kernels in {took:.0f} s", file=sys.stderr, flush=True)
+    return took
 
 
 def simulator_source(rate: float) -> list[str]:
@@ -82,9 +113,10 @@ def run_pipeline(
     launcher = Launcher(cfg, out, restart=restart, zenoh=zenoh)
     recording = out / RECORDING_NAME
     detach = attach(launcher) if attach is not None else None
+    t0 = time.monotonic()
+    compile_first(cfg, progress)
     bar = tqdm(desc="scans", unit="scan", dynamic_ncols=True, disable=not progress, leave=progress)
     try:
-        t0 = time.monotonic()
         launcher.start_consumers(recording)
         expect = list(topology.PIPELINE)
         if viewer or save_rrd:

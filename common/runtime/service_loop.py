@@ -42,6 +42,7 @@ log = logging.getLogger("swarmslam.service")
 PROGRESS_EVERY_S = 0.5
 LINGER_S = 120.0  # longest a finished service waits for the recorder to drain its messages
 ROUTE_TIMEOUT_S = 30.0  # longest a route probe waits for consumers (or publishers) to answer
+STARTING_LIMIT_S = 1800.0  # longest the source waits for a service that says it is still starting
 BEST_EFFORT_READY_S = 10.0  # longest the source waits for a best-effort service before it starts without
 RESTART_GRACE_S = 60.0  # longest the source waits for a restartable service to come back
 SLOW_PUBLISH_S = 1.0  # a publication blocked longer than this is logged
@@ -448,14 +449,29 @@ def serve_sim(
 
 
 def _wait_ready(
-    svc: Service, lock: threading.Condition, alive: dict[str, bool], names: list[str], until: float
+    svc: Service,
+    lock: threading.Condition,
+    alive: dict[str, bool],
+    names: list[str],
+    until: float,
+    starting: dict[str, bool] | None = None,
 ) -> list[str]:
     """Wait (holding ``lock``) until every one of ``names`` has its liveliness token, or ``until``;
-    return those still missing."""
+    return those still missing. Past ``until``, a service whose ``starting`` token is present (it is
+    loading or compiling its kernels) is waited for still, up to ``STARTING_LIMIT_S`` in all."""
+    t0, said = time.monotonic(), 0.0
     while True:
         missing = [s for s in names if not alive.get(s)]
-        if not missing or svc.stop.is_set() or time.monotonic() > until:
+        now = time.monotonic()
+        if not missing or svc.stop.is_set():
             return missing
+        if now > until:
+            loading = [s for s in missing if starting and starting.get(s)]
+            if len(loading) < len(missing) or now - t0 > STARTING_LIMIT_S:
+                return missing
+            if now - said > 30.0:
+                log.info("%s: waiting for %s: still starting (compiling kernels?)", svc.name, ", ".join(loading))
+                said = now
         lock.wait(0.1)
 
 
@@ -499,14 +515,22 @@ def serve_source(
             svc.peers[name] = up
             lock.notify_all()
 
+    starting: dict[str, bool] = {}
+
+    def on_starting(name: str, up: bool) -> None:
+        with lock:
+            starting[name] = up
+            lock.notify_all()
+
     flow = topology.flow_topic(expect)
     done_scan = {"k": -1}
     if flow:
         bus.subscribe([flow])
+    bus.watch_alive(on_starting, kind="starting")
     bus.watch_alive(on_alive)
     bus.declare_alive()
     with lock:
-        missing = _wait_ready(svc, lock, alive, expect, time.monotonic() + ready_timeout)
+        missing = _wait_ready(svc, lock, alive, expect, time.monotonic() + ready_timeout, starting)
         if missing:
             svc.status("failed", f"services not ready: {missing}")
             log.error("%s: services not ready after %.0f s: %s", svc.name, ready_timeout, ", ".join(missing))

@@ -53,8 +53,10 @@ def run_offline(
     source: Iterable[tuple[str, str, dict[str, Any]]] | None = None,
     sink: Sink | None = None,
     nodes: list[Any] | None = None,
+    partial: bool = False,
 ) -> dict[str, Any]:
-    """Run the pipeline on ``source`` (default: the simulator); return the evaluator's summary."""
+    """Run the pipeline on ``source`` (default: the simulator); return the evaluator's summary.
+    ``partial``: the source may end before the run does (compiling the kernels on a few scans)."""
     nodes = filter_nodes(cfg) if nodes is None else nodes
     stampers = {n.name: Stamper() for n in nodes}
     routes: dict[str, list[Any]] = {}
@@ -81,6 +83,6 @@ def run_offline(
             for t, payload in outs:
                 queue.append((node.name, t, stampers[node.name].stamp(t, payload)))
     unfinished = [n.name for n in nodes if not n.finished]
-    if unfinished:
+    if unfinished and not partial:
         raise RuntimeError(f"input ended before {', '.join(unfinished)} finished: the source is incomplete")
     return summary
