@@ -1,6 +1,6 @@
-"""``swarmslam experiment``: Monte Carlo runs of several variants and scenarios, offline, in parallel.
+"""``swarmslam experiment``: Monte Carlo runs of several variants and scenarios, offline, on Dask.
 
-The library function is ``services.experiment.run_experiment``; this module turns the options
+The library function is ``common.studies.experiment.run_experiment``; this module turns the options
 (or a named preset with options on top) into run specs and prints what happened.
 """
 
@@ -11,8 +11,8 @@ from typing import Any
 
 from swarmslam.common.cli.options import warnings_to_stderr
 from swarmslam.common.config import VARIANTS
+from swarmslam.common.studies.dask_runner import SCHEDULER_ENV
 from swarmslam.common.studies.experiment import (
-    DEFAULT_WORKERS,
     DIVERGENCE_BOUND_M,
     EXPERIMENT_FILE,
     PRESETS,
@@ -50,8 +50,11 @@ def register(sub: Any) -> None:
         "experiment",
         help="Monte Carlo runs of several variants, scenarios and particle counts, offline and in parallel",
         description="Run every combination of --scenario, --variants, --particles (and --weighting) over seeds "
-        "SEED0 .. SEED0 + RUNS - 1, each through the services' own step functions in one process (no bus), in "
-        f"--workers parallel processes, with a progress bar and an ETA. Each finished run is stored in "
+        "SEED0 .. SEED0 + RUNS - 1 (and every world of --worlds), each through the services' own step functions "
+        "in one process (no bus), as tasks on Dask distributed: a local cluster of --workers processes started "
+        f"here, or the workers of the scheduler at --scheduler (or ${SCHEDULER_ENV}); with a progress bar and an "
+        "ETA. A run that kills its worker is retried on another; one that kills workers again and again is "
+        "recorded as failed. Each finished run is stored in "
         f"DIR/{RUNS_DIR}/<key>.json (configuration, metrics, wall time, or the error of a failed run) and "
         f"DIR/{TRACES_DIR}/<key>.npz (per-scan errors, 2-sigma bounds, NEES, R, paths, final map); a rerun skips "
         f"the stored runs (failed ones are retried), so an interrupted experiment resumes. Afterwards "
@@ -93,14 +96,27 @@ def register(sub: Any) -> None:
         help="world: Bailey's .mat, a JSON world or a shipped one (default, small); default Bailey's map, "
         "bailey/example_webmap.mat in the data folder ($SWARMSLAM_DATA, else shared/data beside the checkout)",
     )
+    p.add_argument(
+        "--worlds",
+        metavar="FAMILY:N",
+        help="run on N generated worlds of a family instead of --world (see 'swarmslam world generate --help'); "
+        "they are generated in memory from --world-seed, identified by their content hash, and written to DIR/worlds/",
+    )
+    p.add_argument("--world-seed", type=int, default=1, metavar="S", help="seed of the --worlds family (default 1)")
     p.add_argument("--loops", type=int, metavar="L", help="laps of the waypoint loop instead of the scenarios' own")
     p.add_argument("--out", metavar="DIR", required=True, help="output folder (created; reused to resume)")
     p.add_argument(
         "--workers",
         type=int,
-        default=DEFAULT_WORKERS,
         metavar="W",
-        help=f"worker processes (default {DEFAULT_WORKERS}; 0: run in this process); BLAS threads are set to 1",
+        help="worker processes of the local Dask cluster, one thread each with BLAS and OpenMP single-threaded "
+        "(default: this machine's CPUs; 0: run in this process, without Dask, for debugging); ignored with --scheduler",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:8786",
+        help=f"submit the runs to this Dask scheduler's workers instead of a local cluster (default ${SCHEDULER_ENV} "
+        "if set); the workers need this swarmslam version installed, no data files: each task carries its world",
     )
     p.add_argument(
         "--divergence-bound",
@@ -122,17 +138,33 @@ def run(args: argparse.Namespace) -> int:
     runs = args.runs if args.runs is not None else (preset.runs if preset else 10)
     loops = args.loops if args.loops is not None else (preset.loops if preset else None)
     specs = make_specs(scenarios, variants, particles, runs, args.seed0, args.weighting or ["paper"])
+    n_worlds = 1
+    if args.worlds:
+        from swarmslam.common.studies.worlds import parse_family
+
+        if args.world:
+            print("swarmslam experiment: give --world or --worlds, not both")
+            return 2
+        try:
+            n_worlds = parse_family(args.worlds)[1]
+        except ValueError as exc:
+            print(f"swarmslam experiment: --worlds: {exc}")
+            return 2
+    where = f" x {n_worlds} worlds of {args.worlds}" if args.worlds else ""
     print(
-        f"swarmslam experiment: {len(specs)} runs ({', '.join(scenarios)} x {', '.join(variants)} x "
-        f"{', '.join(map(str, particles))} particles x {runs} seeds from {args.seed0}) into {args.out}"
+        f"swarmslam experiment: {len(specs) * n_worlds} runs ({', '.join(scenarios)} x {', '.join(variants)} x "
+        f"{', '.join(map(str, particles))} particles x {runs} seeds from {args.seed0}{where}) into {args.out}"
     )
     with warnings_to_stderr("experiment"):
         res = run_experiment(
             specs,
             args.out,
             world=args.world,
+            worlds=args.worlds,
+            world_seed=args.world_seed,
             loops=loops,
             workers=args.workers,
+            scheduler=args.scheduler,
             progress=not args.quiet,
             divergence_bound_m=args.divergence_bound,
             retry_failed=not args.no_retry,

@@ -1,17 +1,23 @@
-"""Monte Carlo experiments: many seeds of several variants and scenarios, offline, in parallel.
+"""Monte Carlo experiments: many seeds of several variants and scenarios, offline, on Dask.
 
 A run is a :class:`RunSpec` (scenario, variant, particles, seed, weighting) on one world (Bailey's
 map by default, ``bailey/example_webmap.mat`` in the data folder, ``$SWARMSLAM_DATA``: an error
-where it is absent). Each run goes through :func:`swarmslam.common.tools.offline.run_offline`
-(the services' own nodes, no bus) in a worker process, and stores two files under the output
-folder, written atomically and the record last, so that a record on disk means a finished run:
+where it is absent; or each of a family of generated worlds, ``common/studies/worlds.py``). Each
+run goes through :func:`swarmslam.common.tools.offline.run_offline` (the services' own nodes, no
+bus) as a task on Dask distributed (``common/studies/dask_runner.py``: a LocalCluster started
+here, or an existing scheduler's workers). The task carries the configuration and the world's
+content, never a path, so a remote worker needs no file of this machine; its result comes back
+and this process alone stores two files under the output folder, written atomically and the
+record last, so that a record on disk means a finished run:
 
 - ``runs/<key>.json``: the spec, the exact configuration, the per-run metrics (or the error and
   traceback of a failed run), the wall time;
 - ``traces/<key>.npz``: per-scan series for the figures (see :data:`TRACE_FIELDS`).
 
 The key names the spec and ends in a hash of the configuration, so a restart skips exactly the
-runs already done with the same settings (failed runs are retried). After every invocation the
+runs already done with the same settings (failed runs are retried). A world file enters the
+configuration as the hash of its content (``sha256:<16 hex digits>``, :func:`world_source`), so
+the key does not depend on where the file sits; shipped worlds keep their names. After every invocation the
 table of all stored runs is rewritten as ``results.parquet`` (pyarrow) and ``results.csv``, one
 row per run (:data:`ID_COLUMNS` then :data:`METRICS`).
 
@@ -46,16 +52,13 @@ import functools
 import hashlib
 import json
 import math
-import multiprocessing
 import os
 import re
 import time
 import traceback
 import warnings
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from multiprocessing.connection import Connection
-from multiprocessing.connection import wait as mp_wait
 from pathlib import Path
 from typing import Any
 
@@ -63,12 +66,12 @@ import numpy as np
 
 from swarmslam.common.config import VARIANTS, RunConfig, load_scenario, make_filter_config
 from swarmslam.common.models import wrap
-from swarmslam.common.world import SHIPPED, bailey_map
+from swarmslam.common.world import SHIPPED, World, bailey_map, load_world
 from swarmslam.services.evaluator.step import aligned_errors
 
-DEFAULT_WORKERS = 2
+DEFAULT_WORKERS: int | None = None  # the machine's CPUs
 DIVERGENCE_BOUND_M = 10.0
-RUNS_DIR, TRACES_DIR = "runs", "traces"
+RUNS_DIR, TRACES_DIR, WORLDS_DIR = "runs", "traces", "worlds"
 EXPERIMENT_FILE = "experiment.json"
 RESULTS_PARQUET, RESULTS_CSV = "results.parquet", "results.csv"
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
@@ -83,6 +86,7 @@ ID_COLUMNS = (
     "particles",
     "seed",
     "world",
+    "world_name",
     "loops",
     "ok",
     "error",
@@ -119,6 +123,10 @@ R_METRICS = (
     "r_mean_abs_log_err",
 )
 COUNTS = ("landmarks_mapped", "scans", "steps", "resamples", "pso_fired_scans", "pso_iterations")
+WORLD_FEATURES = ("landmarks_in_view_mean", "loop_length_m", "revisit_interval_s")
+"""What the run's world and scenario gave the filter, from the simulator's own streams (the same for
+every variant of a seed): landmarks observed per scan, the true path's length per lap, and the
+median time a landmark was out of view before it was seen again (None when none came back)."""
 METRICS = (
     SUMMARY_ERRORS
     + ALIGNED_METRICS
@@ -126,6 +134,7 @@ METRICS = (
     + ("nees_outside_band_fraction", "nees_undefined_scans")
     + R_METRICS
     + COUNTS
+    + WORLD_FEATURES
 )
 TRACE_FIELDS = {
     "scan": "scan index",
@@ -272,6 +281,72 @@ def resolve_world(world: str | None) -> tuple[str, str]:
     return str(path.resolve()), ""
 
 
+@dataclass(frozen=True)
+class WorldSource:
+    """A world as the runs get it: the configuration's name for it, a display name, its content.
+
+    ``ident`` is what ``RunConfig.world`` holds: a shipped world's name, else ``sha256:`` and the
+    hash of the landmarks and waypoints, so that neither the key nor the run depends on a path.
+    """
+
+    ident: str
+    name: str
+    landmarks: tuple[tuple[float, float], ...]
+    waypoints: tuple[tuple[float, float], ...]
+
+    def payload(self) -> dict[str, Any]:
+        """The world's content as it travels inside a task (plain lists of float64)."""
+        return {
+            "name": self.name,
+            "landmarks": [list(p) for p in self.landmarks],
+            "waypoints": [list(p) for p in self.waypoints],
+        }
+
+
+def world_source(world: str | World | Mapping[str, Any]) -> WorldSource:
+    """The :class:`WorldSource` of a shipped name, a world file, a loaded World or a generated dict."""
+    from swarmslam.common.studies.worlds import world_id
+
+    if isinstance(world, str):
+        loaded = load_world(world)
+        name = world if world in SHIPPED else Path(world).stem
+        lm, wp = loaded.landmarks.tolist(), loaded.waypoints.tolist()
+        ident = world if world in SHIPPED else f"sha256:{world_id(lm, wp)}"
+    elif isinstance(world, World):
+        name, lm, wp = world.name, world.landmarks.tolist(), world.waypoints.tolist()
+        ident = f"sha256:{world_id(lm, wp)}"
+    else:
+        name, lm, wp = str(world["name"]), world["landmarks"], world["waypoints"]
+        ident = f"sha256:{world_id(lm, wp)}"
+    as_pairs = lambda pts: tuple((float(x), float(y)) for x, y in pts)  # noqa: E731
+    return WorldSource(ident, name, as_pairs(lm), as_pairs(wp))
+
+
+def world_from_payload(payload: Mapping[str, Any]) -> World:
+    """The World a task's payload describes (ids 0 .. N - 1, as every world file gets)."""
+    lm = np.asarray(payload["landmarks"], dtype=np.float64).reshape(-1, 2)
+    wp = np.asarray(payload["waypoints"], dtype=np.float64).reshape(-1, 2)
+    return World(str(payload["name"]), lm, wp, np.arange(len(lm), dtype=np.int64))
+
+
+def resolve_worlds(world: str | None, family: str | None = None, world_seed: int = 1) -> tuple[list[WorldSource], str]:
+    """The worlds of an experiment and how its metadata names them.
+
+    ``family`` (``FAMILY:N``, exclusive with ``world``) generates N worlds of a family from
+    ``world_seed`` in memory (``common/studies/worlds.py``); otherwise the one world of
+    :func:`resolve_world`.
+    """
+    if family is None:
+        path, _ = resolve_world(world)
+        return [world_source(path)], path
+    if world is not None:
+        raise ValueError("give either a world or a world family (--world or --worlds), not both")
+    from swarmslam.common.studies.worlds import generate_family, parse_family
+
+    name, count = parse_family(family)
+    return [world_source(w) for w in generate_family(name, world_seed, count)], f"{family} (world seed {world_seed})"
+
+
 def run_config(spec: RunSpec, world: str, loops: int | None = None, key: str = "run") -> RunConfig:
     """The RunConfig of one spec (the scenario preset, with ``loops`` laps when given)."""
     sc = load_scenario(spec.scenario)
@@ -281,14 +356,20 @@ def run_config(spec: RunSpec, world: str, loops: int | None = None, key: str = "
     return RunConfig(run_id=key, seed=spec.seed, world=world, scenario=sc, filter=fc)
 
 
-def run_key(spec: RunSpec, cfg: RunConfig) -> str:
-    """File-name key: scenario, method, particles, seed and a hash of the configuration."""
+def run_key(spec: RunSpec, cfg: RunConfig, world_name: str | None = None) -> str:
+    """File-name key: scenario, [world,] method, particles, seed and a hash of the configuration.
+
+    The hash covers the whole configuration, whose world is a shipped name or a content hash
+    (:class:`WorldSource`), so equal settings give equal keys wherever the world file lies.
+    ``world_name`` (several worlds) only makes the key readable.
+    """
     d = cfg.to_dict()
     d.pop("run_id")
     digest = hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
     method = method_label(spec.variant, spec.weighting).replace("/", "-")
     scenario = re.sub(r"[^A-Za-z0-9_.-]", "-", cfg.scenario.name)
-    return f"{scenario}_{method}_m{spec.particles}_s{spec.seed}_{digest}"
+    where = "" if world_name is None else re.sub(r"[^A-Za-z0-9_.-]", "-", world_name) + "_"
+    return f"{scenario}_{where}{method}_m{spec.particles}_s{spec.seed}_{digest}"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -314,6 +395,7 @@ class TraceCollector:
         self.map_est: dict[int, np.ndarray] = {}
         self.pso_iterations: dict[int, int] = {}
         self.neff: dict[int, float] = {}
+        self.scan_ids: list[tuple[float, np.ndarray]] = []
 
     def __call__(self, service: str, topic: str, msg: dict[str, Any]) -> None:
         if topic == "world":
@@ -336,6 +418,27 @@ class TraceCollector:
             self.neff[msg["scan"]] = float(msg["neff"])
         elif topic == "metrics":
             self.metrics.append(msg)
+        elif topic == "scan" and service == "sim":
+            self.scan_ids.append((float(msg["t"]), msg["ids"][msg["ids"] >= 0]))
+
+    def world_features(self, loops: int) -> dict[str, float | None]:
+        """The :data:`WORLD_FEATURES` of the run, from the simulator's scans and truth."""
+        out: dict[str, float | None] = dict.fromkeys(WORLD_FEATURES)
+        if self.scan_ids:
+            out["landmarks_in_view_mean"] = float(np.mean([len(ids) for _, ids in self.scan_ids]))
+        _, true = self.paths()
+        if len(true) > 1:
+            out["loop_length_m"] = float(np.sum(np.hypot(*np.diff(true[:, :2], axis=0).T))) / max(loops, 1)
+        times = np.array([t for t, _ in self.scan_ids])
+        if len(times) > 2:
+            period = float(np.median(np.diff(times)))
+            seen: dict[int, list[float]] = {}
+            for t, ids in self.scan_ids:
+                for i in ids.tolist():
+                    seen.setdefault(i, []).append(t)
+            gaps = [g for ts in seen.values() for g in np.diff(ts) if g > 1.5 * period]
+            out["revisit_interval_s"] = float(np.median(gaps)) if gaps else None
+        return out
 
     def paths(self) -> tuple[np.ndarray, np.ndarray]:
         """Estimated and true poses (n, 3) at every step that has both."""
@@ -405,8 +508,10 @@ def _num(v: Any) -> float | None:
     return None if v is None or not np.isfinite(v) else float(v)
 
 
-def run_metrics(summary: Mapping[str, Any], col: TraceCollector, trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """The per-run figures of :data:`METRICS` from the evaluator's summary and the traces."""
+def run_metrics(
+    summary: Mapping[str, Any], col: TraceCollector, trace: Mapping[str, np.ndarray], loops: int = 1
+) -> dict[str, Any]:
+    """The per-run figures of :data:`METRICS` from the evaluator's summary and the traces (``loops`` laps)."""
     out: dict[str, Any] = {}
     for k in SUMMARY_ERRORS + NEES_SUMMARY:
         out[k] = _num(summary.get(k))
@@ -426,6 +531,7 @@ def run_metrics(summary: Mapping[str, Any], col: TraceCollector, trace: Mapping[
     for k in ("r_final_sigma_range_m", "r_final_sigma_bearing_deg", "r_final_rel_err_range"):
         out[k] = None
     out["r_final_rel_err_bearing"] = out["r_mean_abs_log_err"] = None
+    out.update(col.world_features(loops))
     if col.r:
         sig = np.array([_sigmas(col.r[k]) for k in sorted(col.r)])  # float64, not the trace's float32
         out["r_final_sigma_range_m"], out["r_final_sigma_bearing_deg"] = _num(sig[-1, 0]), _num(sig[-1, 1])
@@ -454,33 +560,58 @@ def _save_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
     _write_atomic(path, write)
 
 
-def execute_run(key: str, spec: dict[str, Any], config: dict[str, Any], out_dir: str) -> dict[str, Any]:
-    """Run one spec offline and store its trace and record; a failure is recorded, not raised.
+Task = tuple[str, dict[str, Any], dict[str, Any], dict[str, Any]]  # (key, spec, configuration, world payload)
 
-    Top-level (picklable) so that worker processes can call it; returns the stored record.
+
+def compute_run(
+    key: str, spec: dict[str, Any], config: dict[str, Any], world: Mapping[str, Any] | None = None
+) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """Run one spec offline; return its record and trace (None for a failed run). No file I/O.
+
+    Top-level (picklable) so that a Dask worker can call it; ``world`` is the world's content
+    (:meth:`WorldSource.payload`), None to load ``config["world"]`` here. A failure is the
+    record's ``error``, never raised: the experiment goes on.
     """
-    out = Path(out_dir)
     t0, c0 = time.perf_counter(), time.process_time()
     record: dict[str, Any] = {"key": key, "spec": spec, "config": config, "metrics": None, "error": None}
+    if world is not None:
+        record["world_name"] = str(world["name"])
+    trace: dict[str, np.ndarray] | None = None
     try:
-        from swarmslam.common.tools.offline import run_offline  # here: a broken filter import fails this run only
+        from swarmslam.common.tools.offline import run_offline, sim_source  # here: a broken import fails this run only
 
         cfg = RunConfig.from_dict(config)
         col = TraceCollector()
-        summary = run_offline(cfg, sink=col)
+        source = sim_source(cfg, world_from_payload(world)) if world is not None else None
+        summary = run_offline(cfg, source=source, sink=col)
         if not summary:
             raise RuntimeError("the run ended without a summary")
-        trace = col.trace(cfg.scenario.r_filter())
-        record["metrics"] = run_metrics(summary, col, trace)
-        _save_npz(out / TRACES_DIR / f"{key}.npz", trace)
+        tr = col.trace(cfg.scenario.r_filter())
+        record["metrics"] = run_metrics(summary, col, tr, cfg.scenario.loops)
+        trace = tr
     except Exception as exc:  # any failure of a run is its result: the experiment goes on
         record["error"] = f"{type(exc).__name__}: {exc}"
         record["traceback"] = traceback.format_exc()
     record["wall_s"] = time.perf_counter() - t0
-    record["cpu_s"] = time.process_time() - c0  # this process's CPU time: the load-independent cost
+    record["cpu_s"] = time.process_time() - c0  # the worker's CPU time: the load-independent cost
     record["git_revision"] = _revision()
-    _write_json(out / RUNS_DIR / f"{key}.json", record)
+    record["host"] = os.uname().nodename if hasattr(os, "uname") else ""
+    return record, trace
+
+
+def store_run(out: Path, record: dict[str, Any], trace: Mapping[str, np.ndarray] | None) -> dict[str, Any]:
+    """Write a run's trace, then its record (a record on disk means a finished run); return the record."""
+    if trace is not None:
+        _save_npz(out / TRACES_DIR / f"{record['key']}.npz", trace)
+    _write_json(out / RUNS_DIR / f"{record['key']}.json", record)
     return record
+
+
+def execute_run(
+    key: str, spec: dict[str, Any], config: dict[str, Any], out_dir: str, world: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """Run one spec in this process and store it (:func:`compute_run`, then :func:`store_run`)."""
+    return store_run(Path(out_dir), *compute_run(key, spec, config, world))
 
 
 @functools.lru_cache(maxsize=1)
@@ -540,108 +671,60 @@ def _failure_record(key: str, spec: dict[str, Any], config: dict[str, Any], erro
     return {"key": key, "spec": spec, "config": config, "metrics": None, "error": error, "wall_s": None, "cpu_s": None}
 
 
-Task = tuple[str, dict[str, Any], dict[str, Any]]  # (key, spec, configuration)
+Compute = Callable[..., tuple[dict[str, Any], dict[str, np.ndarray] | None]]
 
 
-def _worker_loop(conn: Connection, out_dir: str) -> None:
-    """A worker process: run each task the parent sends, send back its record; None stops it."""
-    with contextlib.suppress(EOFError, KeyboardInterrupt):
-        for task in iter(conn.recv, None):
-            key, spec, cfg = task
-            conn.send(execute_run(key, spec, cfg, out_dir))
+def _execute_all(
+    tasks: list[Task],
+    out: Path,
+    workers: int,
+    progress: bool,
+    *,
+    scheduler: str | None = None,
+    compute: Compute = compute_run,
+    retries: int | None = None,
+    allowed_failures: int | None = None,
+) -> Iterator[dict[str, Any]]:
+    """Run the tasks (in this process with workers=0, else on Dask), storing and yielding each record.
 
-
-class _Worker:
-    """One worker process, its pipe, and the task it is running (None when idle)."""
-
-    def __init__(self, ctx: Any, out: Path) -> None:
-        self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_loop, args=(child, str(out)), daemon=True)
-        self.proc.start()
-        child.close()
-        self.task: Task | None = None
-
-    def give(self, task: Task) -> None:
-        self.task = task
-        self.conn.send(task)
-
-    def stop(self) -> None:
-        with contextlib.suppress(OSError):
-            self.conn.send(None)
-        self.proc.join(timeout=30)
-        if self.proc.is_alive():
-            self.proc.terminate()
-            self.proc.join(timeout=5)
-        self.conn.close()
-
-
-def _run_pool(tasks: list[Task], out: Path, workers: int) -> Iterator[dict[str, Any]]:
-    """Run the tasks in ``workers`` spawned processes, yielding each record as it is done.
-
-    The parent hands one task at a time to an idle worker, so it knows which run a worker that
-    dies (killed, out of memory, a crash in native code) was running: that run is recorded as
-    failed with the exit code, a new worker takes its place, and the other runs go on.
+    Records are written here, in the submitting process, once per key; a run lost to repeated
+    worker deaths is stored as failed with the reason.
     """
-    ctx = multiprocessing.get_context("spawn")  # fresh interpreters: the thread variables take effect
-    queue = list(reversed(tasks))
-    pool = [_Worker(ctx, out) for _ in range(min(workers, len(tasks)))]
-
-    def assign(i: int) -> None:
-        if not pool[i].proc.is_alive():  # died while idle: replace it
-            pool[i].conn.close()
-            pool[i] = _Worker(ctx, out)
-        pool[i].give(queue.pop())
-
-    try:
-        for i in range(len(pool)):
-            if queue:
-                assign(i)
-        while any(w.task is not None for w in pool):
-            busy = [i for i, w in enumerate(pool) if w.task is not None]
-            ready = set(mp_wait([pool[i].conn for i in busy] + [pool[i].proc.sentinel for i in busy]))
-            for i in busy:
-                w = pool[i]
-                if w.conn not in ready and w.proc.sentinel not in ready:
-                    continue
-                try:
-                    rec = w.conn.recv() if w.conn.poll() else None
-                except (EOFError, OSError):
-                    rec = None
-                if rec is None:
-                    w.proc.join(timeout=5)
-                    if w.proc.is_alive():  # ready but nothing to read and not dead: wait again
-                        continue
-                    assert w.task is not None
-                    key, spec, cfg = w.task
-                    rec = _failure_record(key, spec, cfg, f"worker process died (exit code {w.proc.exitcode})")
-                    _write_json(out / RUNS_DIR / f"{key}.json", rec)
-                w.task = None
-                if queue:
-                    assign(i)
-                yield rec
-    finally:
-        for w in pool:
-            if w.task is not None:  # interrupted: do not wait for unfinished runs
-                w.proc.terminate()
-            w.stop()
-
-
-def _execute_all(tasks: list[Task], out: Path, workers: int, progress: bool) -> Iterator[dict[str, Any]]:
-    """Run the tasks (in this process with workers=0), yielding each record when it is done."""
     from tqdm import tqdm
+
+    from swarmslam.common.studies import dask_runner as D
 
     bar = tqdm(total=len(tasks), unit="run", desc="experiment", disable=not progress or not tasks, smoothing=0.1)
     failed = 0
+    by_key = {t[0]: t for t in tasks}
+
+    def lost(key: str, reason: str) -> tuple[dict[str, Any], None]:
+        _, spec, cfg, world = by_key[key]
+        rec = _failure_record(key, spec, cfg, reason)
+        rec["world_name"] = world["name"]
+        return rec, None
+
     try:
-        if workers == 0:
-            records: Iterator[dict[str, Any]] = (execute_run(key, spec, cfg, str(out)) for key, spec, cfg in tasks)
-        else:
-            records = _run_pool(tasks, out, workers)
-        for rec in records:
-            failed += rec["error"] is not None
-            bar.set_postfix_str(f"{failed} failed" if failed else rec["key"].rsplit("_", 1)[0], refresh=False)
-            bar.update(1)
-            yield rec
+        with contextlib.ExitStack() as stack:
+            if not tasks:
+                results: Iterator[Any] = iter(())
+            elif workers == 0 and scheduler is None:
+                results = (compute(*t) for t in tasks)
+            else:
+                client = stack.enter_context(
+                    D.dask_client(
+                        scheduler, workers, D.DEFAULT_ALLOWED_FAILURES if allowed_failures is None else allowed_failures
+                    )
+                )
+                jobs = [(t[0], t) for t in tasks]
+                retry = D.DEFAULT_RETRIES if retries is None else retries
+                results = D.run_tasks(client, jobs, compute, lost, retry)
+            for rec, trace in results:
+                store_run(out, rec, trace)
+                failed += rec["error"] is not None
+                bar.set_postfix_str(f"{failed} failed" if failed else rec["key"].rsplit("_", 1)[0], refresh=False)
+                bar.update(1)
+                yield rec
     finally:
         bar.close()
 
@@ -651,65 +734,88 @@ def run_experiment(
     out: str | Path,
     *,
     world: str | None = None,
+    worlds: str | None = None,
+    world_seed: int = 1,
     loops: int | None = None,
-    workers: int = DEFAULT_WORKERS,
+    workers: int | None = DEFAULT_WORKERS,
+    scheduler: str | None = None,
     progress: bool = True,
     divergence_bound_m: float = DIVERGENCE_BOUND_M,
     retry_failed: bool = True,
     label: str = "",
+    compute: Compute = compute_run,
+    retries: int | None = None,
+    allowed_failures: int | None = None,
 ) -> ExperimentResult:
-    """Run every spec not yet stored under ``out`` and rewrite the results table.
+    """Run every spec not yet stored under ``out`` on every world, and rewrite the results table.
 
-    ``world``: see :func:`resolve_world`; ``loops``: laps instead of the scenarios' own;
-    ``workers``: worker processes (0 runs in this process, for debugging); a stored failed run
-    is run again unless ``retry_failed`` is False. ``label`` (e.g. the preset) goes into
-    ``experiment.json`` beside the invocation's settings, counts and wall time.
+    ``world``: see :func:`resolve_world`; ``worlds``: ``FAMILY:N`` generated worlds from
+    ``world_seed`` instead (written to ``out/worlds/`` for the record); ``loops``: laps instead of
+    the scenarios' own; ``workers``: LocalCluster worker processes (None: the machine's CPUs; 0:
+    in this process, for debugging); ``scheduler``: a Dask scheduler's address (default
+    ``$DASK_SCHEDULER_ADDRESS``, else a LocalCluster); a stored failed run is run again unless
+    ``retry_failed`` is False. ``label`` (e.g. the preset) goes into ``experiment.json`` beside
+    the invocation's settings, counts and wall time. ``compute``, ``retries`` and
+    ``allowed_failures`` are for fault tests (:mod:`swarmslam.common.studies.dask_runner`).
     """
+    from swarmslam.common.studies.dask_runner import machine_cpus, scheduler_address
+
+    if workers is None:
+        workers = machine_cpus()
     if workers < 0:
         raise ValueError("workers must be >= 0")
     if loops is not None and loops < 1:
         raise ValueError("loops must be >= 1")
+    scheduler = scheduler_address(scheduler)
     out = Path(out)
     (out / RUNS_DIR).mkdir(parents=True, exist_ok=True)
     (out / TRACES_DIR).mkdir(parents=True, exist_ok=True)
-    world, note = resolve_world(world)
+    sources, shown = resolve_worlds(world, worlds, world_seed)
+    note = ""
+    if worlds is not None:
+        from swarmslam.common.studies.worlds import generate_family, parse_family, world_json
+
+        (out / WORLDS_DIR).mkdir(exist_ok=True)
+        for w in generate_family(parse_family(worlds)[0], world_seed, len(sources)):
+            _write_atomic(out / WORLDS_DIR / f"{w['name']}.json", lambda p, w=w: p.write_text(world_json(w)))
     specs = list(dict.fromkeys(specs))
-    tasks: list[Task] = []
+    tasks: dict[str, Task] = {}
     skipped = 0
-    for spec in specs:
-        key = run_key(spec, run_config(spec, world, loops))
-        stored = read_record(out, key)
-        if stored is not None and (stored.get("error") is None or not retry_failed):
-            skipped += 1
-            continue
-        tasks.append((key, dataclasses.asdict(spec), run_config(spec, world, loops, key).to_dict()))
+    for src in sources:
+        for spec in specs:
+            key = run_key(spec, run_config(spec, src.ident, loops), src.name if len(sources) > 1 else None)
+            stored = read_record(out, key)
+            if stored is not None and (stored.get("error") is None or not retry_failed):
+                skipped += 1
+                continue
+            cfg = run_config(spec, src.ident, loops, key).to_dict()
+            tasks.setdefault(key, (key, dataclasses.asdict(spec), cfg, src.payload()))
     t0 = time.perf_counter()
-    invocation = _log_invocation(
-        out, specs, world, note, loops, workers, divergence_bound_m, label, 0, skipped, [], 0.0, finished=False
-    )
-    with single_threaded_blas():
-        records = list(_execute_all(tasks, out, min(workers, max(len(tasks), 1)) if workers else 0, progress))
-    wall = time.perf_counter() - t0
-    failures = [(r["key"], r["error"]) for r in records if r["error"] is not None]
-    _log_invocation(
+    world_list = [{"id": w.ident, "name": w.name} for w in sources]
+    n_workers = min(workers, max(len(tasks), 1)) if workers else 0
+    log = functools.partial(
+        _log_invocation,
         out,
         specs,
-        world,
+        shown,
         note,
         loops,
-        workers,
+        n_workers,
         divergence_bound_m,
         label,
-        len(records),
-        skipped,
-        failures,
-        wall,
-        finished=True,
-        replace=invocation,
+        worlds=world_list,
+        scheduler=scheduler,
     )
+    invocation = log(0, skipped, [], 0.0, finished=False)
+    run_kw = {"scheduler": scheduler, "compute": compute, "retries": retries, "allowed_failures": allowed_failures}
+    with single_threaded_blas():
+        records = list(_execute_all(list(tasks.values()), out, n_workers, progress, **run_kw))
+    wall = time.perf_counter() - t0
+    failures = [(r["key"], r["error"]) for r in records if r["error"] is not None]
+    log(len(records), skipped, failures, wall, finished=True, replace=invocation)
     csv_path, pq_path = write_results(out, divergence_bound_m)
     return ExperimentResult(
-        out, world, note, len(records), skipped, len(failures), wall, records, csv_path, pq_path, failures
+        out, shown, note, len(records), skipped, len(failures), wall, records, csv_path, pq_path, failures
     )
 
 
@@ -728,6 +834,8 @@ def _log_invocation(
     wall: float,
     finished: bool,
     replace: str | None = None,
+    worlds: list[dict[str, str]] | None = None,
+    scheduler: str | None = None,
 ) -> str:
     """Add an invocation to ``experiment.json``, or update the one with id ``replace``; returns its id.
 
@@ -742,6 +850,9 @@ def _log_invocation(
     except (OSError, ValueError):
         meta = {"invocations": []}
     meta.update(world=world, world_note=note, loops=loops, divergence_bound_m=bound)
+    known = {w["id"]: w for w in meta.get("worlds", [])}
+    known.update({w["id"]: w for w in worlds or []})
+    meta["worlds"] = sorted(known.values(), key=lambda w: w["name"])
     ident = replace or f"{time.time():.6f}-{os.getpid()}"
     kept = [i for i in meta["invocations"] if i.get("id") != ident]
     meta["invocations"] = kept
@@ -760,6 +871,7 @@ def _log_invocation(
             "skipped": skipped,
             "failed": len(failures),
             "workers": workers,
+            "scheduler": scheduler,
             "wall_s": wall,
             "cpu_count": os.cpu_count(),
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
@@ -797,6 +909,7 @@ def result_row(rec: Mapping[str, Any], divergence_bound_m: float = DIVERGENCE_BO
         "particles": int(spec["particles"]),
         "seed": int(spec["seed"]),
         "world": cfg["world"],
+        "world_name": rec.get("world_name") or _world_name(cfg["world"]),
         "loops": int(cfg["scenario"]["loops"]),
         "ok": rec.get("error") is None,
         "error": rec.get("error"),
@@ -807,6 +920,11 @@ def result_row(rec: Mapping[str, Any], divergence_bound_m: float = DIVERGENCE_BO
     }
     row.update({k: m.get(k) for k in METRICS})
     return row
+
+
+def _world_name(world: str) -> str:
+    """A world's display name from the configuration alone (records made before world_name)."""
+    return world if "/" not in world and "\\" not in world else Path(world).stem
 
 
 def load_rows(out: str | Path, divergence_bound_m: float | None = None) -> list[dict[str, Any]]:
@@ -849,7 +967,7 @@ def write_results(out: str | Path, divergence_bound_m: float = DIVERGENCE_BOUND_
         return csv_path, None
     ints = {"particles", "seed", "loops", "nees_undefined_scans", "landmarks_mapped", "scans", "steps"}
     ints |= {"resamples", "pso_fired_scans", "pso_iterations"}
-    strs = {"key", "scenario", "variant", "weighting", "method", "world", "error", "git_revision"}
+    strs = {"key", "scenario", "variant", "weighting", "method", "world", "world_name", "error", "git_revision"}
     bools = {"ok", "diverged"}
     fields = [
         pa.field(
