@@ -131,6 +131,31 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "landmarks": I,
     },
     "summary": {"summary": D},
+    # smoother -> evaluator (docs/architecture.md, "The smoother baseline"): per scan the online
+    # estimate, right after the scan's own iSAM2 update; ml association adds the landmark each
+    # observation went to (the smoother's own label, -2 rejected)
+    "smoother_pose": {
+        "scan": I,
+        "step": I,
+        "t": F,
+        "pose": A("f8", 3),
+        "cov": A("f8", 3, 3),
+        "landmarks": I,
+        "new": I,
+        "assoc?": A("i8", "n"),
+    },
+    # after the last scan, in chunks of at most SMOOTHER_CHUNK rows: the smoothed pose of every scan
+    # and the smoothed map; ``final`` says which estimate (isam2 or batch)
+    "smoother_path": {
+        "chunk": I,
+        "chunks": I,
+        "final": S,
+        "scans": A("i8", "N"),
+        "steps": A("i8", "N"),
+        "t": A("f8", "N"),
+        "poses": A("f8", "N", 3),
+    },
+    "smoother_map": {"chunk": I, "chunks": I, "final": S, "ids": A("i8", "N"), "mean": A("f8", "N", 2), "stats": D},
     # every service -> supervisor, recorder
     "status": {"service": S, "state": S, "scan": I, "counters": D, "detail": S},
     # pose filter, mapper -> recorder, on keyframe/<service>: the node's whole state right after
@@ -149,7 +174,10 @@ INPUT_TOPICS = ("world", "control", "truth", "scan", "end")
 # State keyframes (RunConfig.keyframe_every): recomputed by replay like the outputs, byte for byte.
 KEYFRAME_PREFIX = "keyframe/"
 KEYFRAME_TOPICS = ("keyframe/pose_filter", "keyframe/mapper")
-RECOMPUTED_TOPICS = OUTPUT_TOPICS + KEYFRAME_TOPICS
+# The smoother's outputs (``swarmslam run --smoother``, ``--variant isam2|batch``): recomputed too.
+SMOOTHER_TOPICS = ("smoother_pose", "smoother_path", "smoother_map")
+SMOOTHER_CHUNK = 1000  # poses per smoother_path message, landmarks per smoother_map message
+RECOMPUTED_TOPICS = OUTPUT_TOPICS + KEYFRAME_TOPICS + SMOOTHER_TOPICS
 MAX_SIZE = 10_000_000  # no array dimension may claim more than this
 
 

@@ -18,6 +18,11 @@ PIPELINE = ("pose_filter", "mapper", "evaluator", "recorder")
 RESTARTABLE = ("pose_filter", "mapper")
 """The services that can resume from a state keyframe after a failure."""
 
+SMOOTHER = "smoother"
+SMOOTHER_VARIANTS = ("isam2", "batch")
+"""``--variant`` values that run the factor-graph smoother alone, with no pose filter or mapper:
+its final estimate is iSAM2's own or a batch Levenberg-Marquardt fit (services/smoother/)."""
+
 BEST_EFFORT = ("monitor",)
 """Consumers that may fall behind, fail or be absent without affecting the run."""
 
@@ -39,11 +44,11 @@ class Topic:
 TOPICS: dict[str, Topic] = {
     t.name: t
     for t in (
-        Topic("world", SOURCE, ("pose_filter", "mapper", "evaluator")),
-        Topic("control", SOURCE, ("pose_filter",)),
+        Topic("world", SOURCE, ("pose_filter", "mapper", "evaluator", SMOOTHER)),
+        Topic("control", SOURCE, ("pose_filter", SMOOTHER)),
         Topic("truth", SOURCE, ("evaluator",)),
-        Topic("scan", SOURCE, ("pose_filter", "mapper", "evaluator")),
-        Topic("end", SOURCE, ("mapper", "evaluator")),
+        Topic("scan", SOURCE, ("pose_filter", "mapper", "evaluator", SMOOTHER)),
+        Topic("end", SOURCE, ("mapper", "evaluator", SMOOTHER)),
         Topic("map_prior", "mapper", ("pose_filter",)),
         Topic("particles", "pose_filter", ("mapper", "evaluator")),
         Topic("pose", "pose_filter", ("evaluator",)),
@@ -53,12 +58,29 @@ TOPICS: dict[str, Topic] = {
         Topic("summary", "evaluator", ()),
         Topic("keyframe/pose_filter", "pose_filter", ()),
         Topic("keyframe/mapper", "mapper", ()),
+        # the smoother (swarmslam run --smoother, --variant isam2|batch): per scan, and after the last
+        Topic("smoother_pose", SMOOTHER, ("evaluator",)),
+        Topic("smoother_path", SMOOTHER, ("evaluator",)),
+        Topic("smoother_map", SMOOTHER, ("evaluator",)),
     )
 }
 
 FLOW_CONTROL = ("metrics", "map")
 """The source runs at most a window of scans ahead of the first of these topics whose publisher
 it expects: the evaluator's metrics, else the mapper's map (``serve_source``)."""
+
+
+def smoother_alone(variant: str) -> bool:
+    """Whether ``variant`` runs the smoother alone (no pose filter, no mapper)."""
+    return variant in SMOOTHER_VARIANTS
+
+
+def pipeline(variant: str, smoother: bool = False) -> tuple[str, ...]:
+    """The lossless consumers a run starts, as ``PIPELINE``: the smoother, evaluator and recorder for a
+    smoother variant; ``PIPELINE`` with the smoother first when ``smoother`` runs it beside the filter."""
+    if smoother_alone(variant):
+        return (SMOOTHER, "evaluator", "recorder")
+    return (SMOOTHER, *PIPELINE) if smoother else PIPELINE
 
 
 def publisher(topic: str) -> str:

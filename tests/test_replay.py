@@ -91,7 +91,7 @@ def test_reprocess_reproduces_every_output_byte_for_byte(recorded: Path, cfg: Ru
     result = diff_recordings(recorded, new)
     assert result.identical, result.describe()
     # the outputs and the state keyframes (map_final exists with unknown association only)
-    assert set(result.channels) == set(messages.RECOMPUTED_TOPICS) - {"map_final"}
+    assert set(result.channels) == set(messages.RECOMPUTED_TOPICS) - {"map_final", *messages.SMOOTHER_TOPICS}
     assert all(c.count_a > 0 for c in result.channels.values())
     assert diff_recordings(recorded, new, messages.INPUT_TOPICS).identical
     original = load_recording(recorded)

@@ -281,7 +281,8 @@ def test_killed_service_is_restarted_and_the_run_matches_byte_for_byte(reference
     assert rec.complete
     d = diff_recordings(reference, rec)  # every output and keyframe
     assert d.identical, d.describe()
-    assert set(d.channels) == set(messages.RECOMPUTED_TOPICS) - {"map_final"}  # ml association only
+    # map_final: ml association only; no smoother in this run
+    assert set(d.channels) == set(messages.RECOMPUTED_TOPICS) - {"map_final", *messages.SMOOTHER_TOPICS}
 
 
 @pytest.mark.zenoh

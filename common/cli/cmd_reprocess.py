@@ -11,11 +11,11 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from swarmslam.common import messages
 from swarmslam.common.cli.cmd_run import TABLE, print_table, r_floor_warning
 from swarmslam.common.cli.options import add_run_options, config_from_args, warnings_to_stderr
 from swarmslam.common.tools.replay import (
     RECORDING_NAME,
+    REPROCESS_TOPICS,
     SUMMARY_NAME,
     diff_recordings,
     load_recording,
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
             "(record a new run with 'swarmslam run' instead)"
         )
     with warnings_to_stderr("reprocess"):
-        rec = load_recording(args.file, topics=messages.INPUT_TOPICS)
+        rec = load_recording(args.file, topics=REPROCESS_TOPICS)
         base = None if args.config else recorded_config(rec)
         cfg = config_from_args(args, base=base)
         if args.scenario and base is not None:  # a preset's loop count must not hide the recorded one

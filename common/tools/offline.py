@@ -16,11 +16,13 @@ import numpy as np
 
 from swarmslam.common.config import RunConfig
 from swarmslam.common.node import Output, Stamper
+from swarmslam.common.topology import smoother_alone
 from swarmslam.common.world import World, load_world
 from swarmslam.services.evaluator.node import EvaluatorNode
 from swarmslam.services.mapper.node import MapperNode
 from swarmslam.services.pose_filter.node import PoseFilterNode
 from swarmslam.services.sim.node import SimNode
+from swarmslam.services.smoother.node import SmootherNode
 
 Sink = Callable[[str, str, dict[str, Any]], None]  # (service, topic, stamped message)
 
@@ -43,8 +45,13 @@ def sim_source(cfg: RunConfig, world: World | None = None) -> Iterator[tuple[str
             yield "sim", topic, st.stamp(topic, payload)
 
 
-def filter_nodes(cfg: RunConfig) -> list[Any]:
-    """The consuming nodes of one run, in delivery order."""
+def filter_nodes(cfg: RunConfig, smoother: bool = False) -> list[Any]:
+    """The consuming nodes of one run, in delivery order: the filter's, with the smoother beside it
+    (``smoother``), or the smoother alone for a smoother variant (``--variant isam2|batch``)."""
+    if smoother_alone(cfg.filter.variant):
+        return [SmootherNode(cfg), EvaluatorNode(cfg)]
+    if smoother:
+        return [PoseFilterNode(cfg), MapperNode(cfg), SmootherNode(cfg), EvaluatorNode(cfg, smoother=True)]
     return [PoseFilterNode(cfg), MapperNode(cfg), EvaluatorNode(cfg)]
 
 
@@ -54,10 +61,12 @@ def run_offline(
     sink: Sink | None = None,
     nodes: list[Any] | None = None,
     partial: bool = False,
+    smoother: bool = False,
 ) -> dict[str, Any]:
     """Run the pipeline on ``source`` (default: the simulator); return the evaluator's summary.
-    ``partial``: the source may end before the run does (compiling the kernels on a few scans)."""
-    nodes = filter_nodes(cfg) if nodes is None else nodes
+    ``partial``: the source may end before the run does (compiling the kernels on a few scans).
+    ``smoother``: the smoother runs beside the filter (``filter_nodes``)."""
+    nodes = filter_nodes(cfg, smoother) if nodes is None else nodes
     stampers = {n.name: Stamper() for n in nodes}
     routes: dict[str, list[Any]] = {}
     for n in nodes:

@@ -68,6 +68,16 @@ def provenance(config: RunConfig, created_by: str = "swarmslam") -> dict[str, An
     return common_provenance.provenance(config.to_dict(), created_by)
 
 
+REPROCESS_TOPICS = (*INPUT_TOPICS, "smoother_pose")
+"""What reprocess loads of a recording: the inputs, and the smoother's per-scan topic, whose presence
+says that the run had the smoother (``swarmslam run --smoother``), so that reprocess runs it too."""
+
+
+def recorded_smoother(rec: Recording) -> bool:
+    """Whether the recording's run had the smoother (loaded with ``REPROCESS_TOPICS``)."""
+    return any(m.topic == "smoother_pose" for m in rec.messages)
+
+
 def recorded_config(rec: Recording) -> RunConfig:
     """The run configuration stored in a recording's metadata; ValueError when it has none."""
     d = rec.metadata.get("config")
@@ -210,8 +220,9 @@ def _run_summary(
     }
 
 
-def record_offline_run(cfg: RunConfig, out_dir: str | Path) -> Path:
-    """Simulate and filter ``cfg`` in one process, recording every message like a live run.
+def record_offline_run(cfg: RunConfig, out_dir: str | Path, smoother: bool = False) -> Path:
+    """Simulate and filter ``cfg`` in one process, recording every message like a live run
+    (``smoother``: with the smoother beside the filter).
 
     Writes ``out_dir/run.mcap`` and ``out_dir/summary.json``; returns the recording's path.
     For tests, and for ``reprocess`` users who have no live recording.
@@ -220,7 +231,7 @@ def record_offline_run(cfg: RunConfig, out_dir: str | Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with OfflineRecorder(out / RECORDING_NAME, provenance(cfg, created_by="swarmslam offline")) as rec:
-        summary = run_offline(cfg, source=sim_source(cfg), sink=rec)
+        summary = run_offline(cfg, source=sim_source(cfg), sink=rec, smoother=smoother)
     _write_summary(out, _run_summary(summary, cfg, rec, time.perf_counter() - t0, "offline"))
     return out / RECORDING_NAME
 
@@ -236,10 +247,12 @@ def reprocess(
     *,
     progress: bool = False,
     record: bool = True,
+    smoother: bool | None = None,
 ) -> dict[str, Any]:
     """Run the recorded inputs through the filter nodes again; write a new recording and summary.
 
-    ``source`` is a path or an already loaded Recording (with at least the input topics).
+    ``source`` is a path or an already loaded Recording (with at least the input topics, and
+    ``smoother_pose`` for the smoother to be found: ``REPROCESS_TOPICS``).
     ``config`` defaults to the recording's own; with it, every output message reproduces the
     recording's bytes (a VersionWarning says when package versions or source differ from the
     recording's). Input messages are decoded with ``messages.decode`` in file order and keep their
@@ -247,7 +260,8 @@ def reprocess(
     freshly encoded. A truncated recording is reprocessed up to its last complete chunk (warned
     by load_recording); when the inputs end before the run's end, the outputs stop there too and
     the summary says ``inputs_complete: false``. ``record=False`` writes only the summary (faster:
-    for parameter studies that need the figures, not the messages).
+    for parameter studies that need the figures, not the messages). ``smoother`` runs the smoother
+    beside the filter; None (default) when the recording's run had it (``recorded_smoother``).
 
     Returns what is written to ``out_dir/summary.json``: the evaluator's summary (absent when the
     inputs were incomplete) plus ``wall_s``, ``realtime_factor``, ``run_id``, ``recording``,
@@ -255,9 +269,10 @@ def reprocess(
     and ``source_complete``.
     """
     t0 = time.perf_counter()
-    rec = source if isinstance(source, Recording) else load_recording(source, topics=INPUT_TOPICS)
+    rec = source if isinstance(source, Recording) else load_recording(source, topics=REPROCESS_TOPICS)
     cfg = config if config is not None else recorded_config(rec)
     meta = {**provenance(cfg, created_by="swarmslam reprocess"), "source_recording": str(rec.path)}
+    smoother = recorded_smoother(rec) if smoother is None else smoother
     if rec.metadata:
         warn_if_versions_differ(rec, meta)
     out = Path(out_dir)
@@ -269,7 +284,7 @@ def reprocess(
     with OfflineRecorder(out_path if record else None, meta) as writer:
         writer.copy_inputs = True
         feed = _InputFeed(inputs, writer, progress)
-        nodes = filter_nodes(cfg)
+        nodes = filter_nodes(cfg, smoother)
         try:
             summary = run_offline(cfg, source=feed, sink=writer, nodes=nodes)
         except RuntimeError:

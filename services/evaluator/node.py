@@ -10,10 +10,16 @@ still counts); the summary then adds ``steps_without_truth`` and the figures aft
 alignment of the map (``step.aligned_errors``). With a measurement gate it adds
 ``gated_measurements``, the sum of the mapper's per-scan ``gated`` counts. Simulated runs carry
 neither, and their summaries are unchanged.
+
+The smoother (``smoother=True``: ``swarmslam run --smoother``) adds its online and smoothed
+figures under ``smoother`` in the summary, which then waits for its final path and map. With a
+smoother variant (``--variant isam2|batch``) there is no pose filter or mapper: the per-scan
+``metrics`` and the summary's top-level figures are the smoother's (``services/evaluator/smoother_eval.py``).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -22,7 +28,9 @@ from swarmslam.common.association import ML
 from swarmslam.common.config import RunConfig
 from swarmslam.common.models import sensor_poses
 from swarmslam.common.node import InputError, Output
+from swarmslam.common.topology import smoother_alone
 from swarmslam.services.evaluator.association_eval import AssociationScorer, match_map
+from swarmslam.services.evaluator.smoother_eval import SmootherScorer
 from swarmslam.services.evaluator.step import (
     ErrorAccumulator,
     MapErrorTracker,
@@ -35,11 +43,26 @@ from swarmslam.services.evaluator.step import (
 
 class EvaluatorNode:
     name = "evaluator"
-    inputs = ("world", "truth", "scan", "pose", "map", "map_final", "particles", "end")
+    inputs = (
+        "world",
+        "truth",
+        "scan",
+        "pose",
+        "map",
+        "map_final",
+        "particles",
+        "end",
+        "smoother_pose",
+        "smoother_path",
+        "smoother_map",
+    )
     outputs = ("metrics", "summary")
 
-    def __init__(self, cfg: RunConfig) -> None:
+    def __init__(self, cfg: RunConfig, smoother: bool = False) -> None:
         self.cfg = cfg
+        self.alone = smoother_alone(cfg.filter.variant)  # the smoother alone: no pose filter, no mapper
+        self.with_smoother = smoother or self.alone
+        self.smoother: SmootherScorer | None = None
         self.truth_map: dict[int, np.ndarray] | None = None
         self.map_errors: MapErrorTracker | None = None
         self.r_true: list[float] | None = None
@@ -88,16 +111,28 @@ class EvaluatorNode:
             self.r_true = None if r is None else [float(np.sqrt(r[0, 0])), float(np.degrees(np.sqrt(r[1, 1])))]
             self.truth_point = msg.get("truth_point")  # the truth is of this point of the vehicle (GPS antenna)
             self.truth_heading = msg.get("truth_heading") is not False
+            if self.with_smoother and self.smoother is None:
+                self.smoother = SmootherScorer(self.truth_map, self.truth_point, self.ml)
         elif topic == "truth":
             valid = msg.get("valid")
             self.truth_flagged = self.truth_flagged or valid is not None
-            self.truth[msg["step"]] = None if valid is False else msg["pose"]
+            pose = None if valid is False else msg["pose"]
+            if self.smoother is not None:
+                self.smoother.add_truth(msg["step"], pose)
+            if not self.alone:
+                self.truth[msg["step"]] = pose
+        elif topic.startswith("smoother_"):
+            if self.smoother is None:
+                raise InputError(f"{topic} before the world, or from a smoother this evaluator was not started for")
+            self.smoother.add(topic, msg)
         elif topic == "pose":
             self.poses[msg["step"]] = msg
         elif topic == "map":
             self.maps[msg["scan"]] = msg
         elif topic == "scan":
-            if self.ml:
+            if self.smoother is not None:
+                self.smoother.add_scan(msg["step"])
+            if self.ml and not self.alone:
                 self._score(msg["scan"], ids=msg["ids"])
         elif topic == "map_final":
             self.final_chunks[msg["chunk"]] = msg
@@ -123,6 +158,10 @@ class EvaluatorNode:
         out: list[Output] = []
         if self.truth_map is None or self.done:
             return out
+        if self.alone:
+            return self._advance_smoother()
+        if self.smoother is not None:
+            self.smoother.score_online()
         while self.next_step in self.truth and self.next_step in self.poses:
             s = self.next_step
             p, t = self.poses.pop(s), self.truth.pop(s)
@@ -154,9 +193,79 @@ class EvaluatorNode:
         if self.ml:  # the final map, all its chunks, and every scan's association scored
             complete = complete and self.final_count is not None and len(self.final_chunks) == self.final_count
             complete = complete and not self.scan_ids and not self.assoc
+        if self.smoother is not None:
+            complete = complete and self.smoother.complete(e["scans"])
         if complete and self.particles_seen >= e["scans"]:  # every input counted: no race with the last ones
             self.done = True
             out.append(("summary", {"summary": self.summary()}))
+        return out
+
+    def _advance_smoother(self) -> list[Output]:
+        """The smoother alone: metrics per online estimate, the summary once its final map is in."""
+        sm = self.smoother
+        assert sm is not None
+        out: list[Output] = []
+        for msg, err in sm.score_online():
+            pos, head, value = (None, None, None) if err is None else err
+            self.last_t = msg["t"]
+            self.landmarks_now = msg["landmarks"]
+            if err is not None:
+                self.acc.add(pos, head, pos)
+                self.acc.add_nees(value)
+            else:
+                self.steps_without_truth += 1
+            out.append(
+                (
+                    "metrics",
+                    {
+                        "scan": msg["scan"],
+                        "step": msg["step"],
+                        "t": msg["t"],
+                        "pos_err": pos,
+                        "head_err_deg": None if head is None or not self.truth_heading else math.degrees(head),
+                        "best_pos_err": pos,
+                        "nees": value,
+                        "map_rmse": None,
+                        "landmarks": msg["landmarks"],
+                    },
+                )
+            )
+        e = self.end
+        if e is not None and sm.complete(e["scans"]):
+            self.done = True
+            out.append(("summary", {"summary": self.smoother_summary()}))
+        return out
+
+    def smoother_summary(self) -> dict[str, Any]:
+        """The summary of a smoother variant: the top-level figures are the smoother's at the scan
+        times, online for isam2 and smoothed for batch; ``smoother`` holds all of them."""
+        assert self.smoother is not None
+        s = self.smoother.summary()
+        smoothed = self.cfg.filter.variant == "batch"
+        fc, sc = self.cfg.filter, self.cfg.scenario
+        out: dict[str, Any] = {
+            "rmse_position_m": s["smoothed_rmse_position_m"] if smoothed else s["online_rmse_position_m"],
+            "rmse_heading_deg": s["smoothed_rmse_heading_deg"] if smoothed else s["online_rmse_heading_deg"],
+            "final_position_error_m": self.acc.last_pos,
+            "map_rmse_m": s["map_rmse_m"],
+            "landmarks_mapped": s["landmarks_mapped"],
+            "nees_pose_mean": s["online_nees_pose_mean"],
+            "scans": self.smoother.next_scan,
+            "steps": self.acc.n,
+            "sim_time_s": self.last_t,
+            "particles": None,
+            "seed": self.cfg.seed,
+            "variant": fc.variant,
+            "association": fc.association,
+            "scenario": sc.name,
+            "world": self.cfg.world,
+            "smoother": s,
+        }
+        if self.truth_flagged:
+            out["steps_without_truth"] = self.steps_without_truth
+        if not self.truth_heading:
+            out["rmse_heading_deg"] = None
+            out["truth_heading"] = False
         return out
 
     def _scored(self, pose: np.ndarray) -> np.ndarray:
@@ -260,6 +369,8 @@ class EvaluatorNode:
             out["truth_heading"] = False
         if self.ml:
             out.update(self._ml_summary())
+        if self.smoother is not None:
+            out["smoother"] = self.smoother.summary()
         if self.truth_flagged:
             out["steps_without_truth"] = self.steps_without_truth
             est = np.array([e for e, _ in self.path]).reshape(-1, 3)
