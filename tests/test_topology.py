@@ -13,6 +13,7 @@ from swarmslam.services.mapper.node import MapperNode
 from swarmslam.services.monitor.node import TOPICS as MONITOR_TOPICS
 from swarmslam.services.pose_filter.node import PoseFilterNode
 from swarmslam.services.sim.node import SimNode
+from swarmslam.services.smoother.node import SmootherNode
 
 CFG = RunConfig(world="small")
 
@@ -24,6 +25,7 @@ CFG = RunConfig(world="small")
         ("mapper", MapperNode(CFG)),
         ("evaluator", EvaluatorNode(CFG)),
         ("sim", SimNode(CFG, load_world("small"))),
+        ("smoother", SmootherNode(CFG)),
     ],
 )
 def test_each_nodes_inputs_and_outputs_are_the_topologys(service, node):
@@ -43,7 +45,15 @@ def test_every_topic_has_a_schema_and_the_recorder_and_monitor_see_all():
 def test_the_launcher_reads_the_topology():
     assert launcher.CONSUMER_INPUTS["mapper"] == topology.inputs_of("mapper")
     assert launcher.PUBLISHERS["map_prior"] == "mapper"
-    assert set(launcher.COMMANDS) == set(topology.PIPELINE)
+    assert set(launcher.COMMANDS) == set(topology.PIPELINE) | {topology.SMOOTHER}
+    assert launcher.CONSUMER_INPUTS[topology.SMOOTHER] == topology.inputs_of(topology.SMOOTHER)
+
+
+def test_the_smoother_runs_beside_the_filter_or_alone():
+    assert topology.pipeline("fastslam1") == topology.PIPELINE
+    assert topology.pipeline("fastslam1", smoother=True) == (topology.SMOOTHER, *topology.PIPELINE)
+    for variant in topology.SMOOTHER_VARIANTS:
+        assert set(topology.pipeline(variant)) == {topology.SMOOTHER, "evaluator", "recorder"}
 
 
 def test_flow_control_paces_on_the_evaluator_else_the_mapper():

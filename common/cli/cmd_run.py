@@ -28,6 +28,14 @@ TABLE = [
 ]
 
 
+SMOOTHER_TABLE = [
+    ("online_rmse_position_m", "smoother RMS, online", "m"),
+    ("smoothed_rmse_position_m", "smoother RMS, smoothed", "m"),
+    ("map_rmse_m", "smoother map RMS", "m"),
+    ("chi2_per_dof", "smoother chi2/dof", ""),
+]
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "run",
@@ -76,6 +84,12 @@ def add_launch_options(p) -> None:
         default=0.0,
         metavar="max|FACTOR",
         help="'max' (default): as fast as the services allow, without loss; FACTOR: sim time at FACTOR x real time",
+    )
+    p.add_argument(
+        "--smoother",
+        action="store_true",
+        help="also start the factor-graph smoother (iSAM2 online, batch Levenberg-Marquardt at the end) beside the "
+        "filter; the summary gains its figures under 'smoother' (docs/architecture.md, 'The smoother baseline')",
     )
     p.add_argument("--viewer", action="store_true", help="also start the Rerun monitor and spawn the viewer")
     p.add_argument("--save-rrd", metavar="FILE", help="also start the Rerun monitor and save an .rrd file")
@@ -130,10 +144,13 @@ def r_floor_warning(s: dict[str, Any], floor_sigma: tuple[float, float]) -> str 
 
 def print_summary(s: dict[str, Any]) -> None:
     print(
-        f"\nswarmslam run {s.get('run_id')}: {s.get('variant')} with {s.get('particles')} particles, "
+        f"\nswarmslam run {s.get('run_id')}: {s.get('variant')} with {s.get('particles') or 'no'} particles, "
         f"seed {s.get('seed')}, scenario {s.get('scenario')}, world {s.get('world')}"
     )
     print_table(s, TABLE)
+    sm = s.get("smoother")
+    if sm:
+        print_table(sm, SMOOTHER_TABLE)
     if s.get("r_final_sigma"):
         print(f"  {'R final (sigma r, b)':24s} {s['r_final_sigma'][0]:.3f} m, {s['r_final_sigma'][1]:.3f} deg")
     for r in s.get("restarts") or []:
@@ -149,11 +166,11 @@ def print_summary(s: dict[str, Any]) -> None:
 def preflight(cfg) -> None:
     """Refuse, before any service starts, what the services would refuse: the world and the filter
     settings (a ``--config`` file's included), each with the message the service would give."""
-    from swarmslam.common.config import make_filter_config
+    from swarmslam.common.cli.options import filter_config
     from swarmslam.common.world import load_world
 
     fields = dataclasses.asdict(cfg.filter)
-    make_filter_config(fields.pop("variant"), **fields)
+    filter_config(fields.pop("variant"), **fields)
     sc = cfg.scenario
     for covariance in (sc.q_true, sc.r_true, sc.q_filter, sc.q_rate, sc.r_filter):
         covariance()  # a scenario's noise settings are checked where they are used
@@ -189,6 +206,7 @@ def launch(cfg, out: Path, source_argv: list[str], args: argparse.Namespace) -> 
         restart_on_failure=getattr(args, "restart_on_failure", False),
         progress=not args.quiet,
         zenoh=zenoh_options(args),
+        smoother=getattr(args, "smoother", False),
     )
     s = res.summary
     print_summary(s)

@@ -44,6 +44,8 @@ def register(sub) -> None:
         "pose-filter": "PSO / FastSLAM pose filter: particles and pose estimates",
         "mapper": "landmark EKF mapper with R adaptation: map priors and map estimates",
         "evaluator": "errors against the truth: per-scan metrics and the run summary",
+        "smoother": "factor-graph smoother baseline (GTSAM iSAM2, batch Levenberg-Marquardt): online and smoothed "
+        "estimates",
         "record": "record every topic of the run to an MCAP file",
     }
     for name, text in helps.items():
@@ -87,6 +89,13 @@ def register(sub) -> None:
                 metavar="FILE.mcap",
                 help="continue a run from this service's last keyframe: the history (keyframe, inputs after it, "
                 "what is already recorded) comes from the run's recorder over the bus, or from FILE.mcap",
+            )
+        if name == "evaluator":
+            p.add_argument(
+                "--smoother",
+                action="store_true",
+                help="score the smoother's estimates too, and wait for its final path and map before the summary "
+                "(the run has a smoother beside the filter: swarmslam run --smoother)",
             )
         if name == "record":
             p.add_argument(
@@ -142,9 +151,11 @@ def start(name: str, args: argparse.Namespace) -> int:
             from swarmslam.services.pose_filter.node import PoseFilterNode as Node
         elif name == "mapper":
             from swarmslam.services.mapper.node import MapperNode as Node
+        elif name == "smoother":
+            from swarmslam.services.smoother.node import SmootherNode as Node
         else:
             from swarmslam.services.evaluator.node import EvaluatorNode as Node
-        node = Node(cfg)
+        node = Node(cfg, smoother=True) if getattr(args, "smoother", False) else Node(cfg)
         if name in ("pose-filter", "mapper"):
             from swarmslam.common import kernels
 

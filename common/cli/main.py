@@ -38,6 +38,7 @@ OWNER = {
     "mapper": "services",
     "evaluator": "services",
     "record": "services",
+    "smoother": "services",
     "replay-source": "replay",
 }
 

@@ -10,8 +10,17 @@ import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
-from swarmslam.common.config import DEFAULT_KEYFRAME_EVERY, VARIANTS, RunConfig, load_scenario, make_filter_config
+from swarmslam.common.config import (
+    DEFAULT_KEYFRAME_EVERY,
+    VARIANTS,
+    FilterConfig,
+    RunConfig,
+    load_scenario,
+    make_filter_config,
+)
+from swarmslam.common.topology import SMOOTHER_VARIANTS, smoother_alone
 
 
 def rate_type(text: str) -> float:
@@ -59,7 +68,12 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         metavar="NAME",
         help="noise and sensor preset (see 'swarmslam scenarios') or a preset .json file; default bailey",
     )
-    g.add_argument("--variant", choices=sorted(VARIANTS), help="named filter variant; default fastslam1")
+    g.add_argument(
+        "--variant",
+        choices=[*sorted(VARIANTS), *SMOOTHER_VARIANTS],
+        help="named filter variant; default fastslam1; isam2 and batch run the factor-graph smoother alone (no pose "
+        "filter or mapper), scored online (isam2) or smoothed by batch Levenberg-Marquardt (batch)",
+    )
     g.add_argument("--particles", type=int, metavar="M", help="number of particles; default 100")
     g.add_argument("--sampler", choices=["prior", "pso", "fastslam2"], help="pose sampler (overrides the variant's)")
     g.add_argument(
@@ -131,6 +145,16 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def filter_config(variant: str, **fields: Any) -> FilterConfig:
+    """``make_filter_config``, with the smoother variants (isam2, batch) too: they keep FastSLAM 1.0's
+    filter fields (the smoother reads the noise models and association settings) under their own name."""
+    if smoother_alone(variant):
+        fields.pop("sampler", None)
+        fields.pop("adapt_r", None)
+        return dataclasses.replace(make_filter_config("fastslam1", **fields), variant=variant)
+    return make_filter_config(variant, **fields)
+
+
 def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
     """Build the RunConfig from a base and the explicit options on top.
 
@@ -189,7 +213,7 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
         if not args.variant:  # keep the base's sampler and R rule unless a new variant is named
             keep.update(sampler=fc.sampler, adapt_r=fc.adapt_r)
         keep.update({k: v for k, v in overrides.items() if v is not None})
-        fc = make_filter_config(variant, **keep)
+        fc = filter_config(variant, **keep)
     if gate == GATE_OFF:
         fc = dataclasses.replace(fc, gate_probability=None)
     keyframe_every = getattr(args, "keyframe_every", None)

@@ -38,12 +38,18 @@ from swarmslam.common.config import RunConfig
 
 log = logging.getLogger("swarmslam.launcher")
 
-CONSUMER_INPUTS = {name: topology.inputs_of(name) for name in ("pose_filter", "mapper", "evaluator")}
+CONSUMER_INPUTS = {name: topology.inputs_of(name) for name in ("pose_filter", "mapper", topology.SMOOTHER, "evaluator")}
 PUBLISHERS = {name: t.publisher for name, t in topology.TOPICS.items()}
 RESTARTABLE = topology.RESTARTABLE  # the services that can resume from a keyframe
 
 
-COMMANDS = {"recorder": "record", "evaluator": "evaluator", "mapper": "mapper", "pose_filter": "pose-filter"}
+COMMANDS = {
+    "recorder": "record",
+    "evaluator": "evaluator",
+    "mapper": "mapper",
+    "pose_filter": "pose-filter",
+    topology.SMOOTHER: "smoother",
+}
 """The ``swarmslam`` subcommand that runs each consumer."""
 
 BEST_EFFORT_GRACE_S = 15.0
@@ -152,11 +158,21 @@ class Launcher:
         if not up:
             self.events.put(("lost", name))
 
-    def start_consumers(self, recording: Path) -> None:
-        """Start the recorder, evaluator, mapper and pose filter: everything but the source, which
-        is started last and waits for their ready statuses."""
-        for name in reversed(topology.PIPELINE):  # the recorder first, so it misses nothing
-            self.start(name, [COMMANDS[name], *(["--file", str(recording)] if name == "recorder" else [])])
+    def start_consumers(
+        self, recording: Path, services: tuple[str, ...] = topology.PIPELINE, smoother: bool = False
+    ) -> None:
+        """Start the recorder, evaluator, mapper and pose filter (``services``: ``topology.pipeline``'s,
+        e.g. with the smoother): everything but the source, which is started last and waits for their
+        ready statuses. The recorder ends once the source and the others are done; ``smoother``
+        tells the evaluator to score the smoother too."""
+        until = ",".join([topology.SOURCE, *(s for s in services if s != "recorder")])
+        for name in reversed(services):  # the recorder first, so it misses nothing
+            argv = [COMMANDS[name]]
+            if name == "recorder":
+                argv += ["--file", str(recording)] + (["--expect", until] if services != topology.PIPELINE else [])
+            if name == "evaluator" and smoother:
+                argv.append("--smoother")
+            self.start(name, argv)
 
     def start(self, name: str, argv: list[str], best_effort: bool = False) -> None:
         """Start ``swarmslam <argv>`` as service ``name``; a best-effort one (the monitor) may fail alone."""

@@ -93,6 +93,7 @@ def run_pipeline(
     progress: bool = True,
     attach: Callable[[Launcher], Callable[[], None]] | None = None,
     zenoh: dict[str, Any] | None = None,
+    smoother: bool = False,
 ) -> PipelineResult:
     """Run ``cfg`` as separate processes over Zenoh on loopback and write ``out/summary.json``.
 
@@ -104,6 +105,8 @@ def run_pipeline(
     ``zenoh``: Zenoh config entries for the launcher's router and every service (e.g. a shorter
     lease, ``transport/link/tx/lease``). The monitor is best-effort: the source waits for it so
     that the view starts at the first message, but its loss or freeze never stops the run.
+    ``smoother`` starts the factor-graph smoother beside the filter; a smoother variant
+    (``--variant isam2|batch``) runs it alone (``topology.pipeline``).
     """
     from tqdm import tqdm
 
@@ -117,8 +120,9 @@ def run_pipeline(
     compile_first(cfg, progress)
     bar = tqdm(desc="scans", unit="scan", dynamic_ncols=True, disable=not progress, leave=progress)
     try:
-        launcher.start_consumers(recording)
-        expect = list(topology.PIPELINE)
+        services = topology.pipeline(cfg.filter.variant, smoother)
+        launcher.start_consumers(recording, services, smoother and not topology.smoother_alone(cfg.filter.variant))
+        expect = list(services)
         if viewer or save_rrd:
             mon = ["monitor"] + (["--viewer"] if viewer else []) + (["--save", save_rrd] if save_rrd else [])
             launcher.start("monitor", mon, best_effort=True)

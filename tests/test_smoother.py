@@ -1,0 +1,168 @@
+"""The factor-graph smoother: a hand-checkable graph, the odometry covariance, determinism, accuracy
+against FastSLAM 1.0, and the pipeline with ``run --smoother`` over Zenoh."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from swarmslam.common import codec, messages
+from swarmslam.common.cli.options import filter_config
+from swarmslam.common.config import RunConfig, Scenario, load_scenario
+from swarmslam.common.models import MotionModel, observe, wrap
+from swarmslam.common.recording import read_recording
+from swarmslam.common.tools.offline import run_offline
+from swarmslam.common.tools.replay import diff_recordings, record_offline_run, reprocess
+from swarmslam.services.smoother.step import BATCH, ISAM2, Odometry, Smoother
+from tests.conftest import short_config
+from tests.test_pipeline import swarmslam
+
+TINY = Scenario(sigma_v=1e-4, sigma_steer_deg=1e-4, sigma_r=1e-4, sigma_b_deg=1e-4)
+
+
+@pytest.mark.parametrize("final", [ISAM2, BATCH])
+def test_three_poses_and_one_landmark_with_tiny_noise_recover_the_truth(final):
+    """Exact controls and measurements: the truth is a zero-residual solution, which the smoother must find."""
+    motion = MotionModel("unicycle")
+    start = np.array([1.0, -2.0, 0.3])
+    landmark = np.array([6.0, 3.0])
+    sm = Smoother(filter_config("isam2"), TINY, start, motion, final=final)
+    pose = start[None, :]
+    truth = []
+    for _ in range(3):
+        for _ in range(10):  # one interval: 10 controls of 1 m/s, 0.2 rad/s for 0.1 s
+            sm.predict(np.array([1.0, 0.2]), 0.1)
+            pose = motion.predict(pose, 1.0, 0.2, 0.1)
+        truth.append(pose[0].copy())
+        z = observe(pose[0], landmark[None, :])
+        res = sm.update(np.array([7]), z)
+        assert np.max(np.abs(res.pose[:2] - pose[0, :2])) < 1e-6 and abs(wrap(res.pose[2] - pose[0, 2])) < 1e-6
+    f = sm.finish()
+    assert f.path.shape == (3, 3) and f.ids.tolist() == [7]
+    np.testing.assert_allclose(f.path[:, :2], np.array(truth)[:, :2], atol=1e-6)
+    np.testing.assert_allclose(wrap(f.path[:, 2] - np.array(truth)[:, 2]), 0.0, atol=1e-6)
+    np.testing.assert_allclose(f.means[0], landmark, atol=1e-6)
+    assert f.chi2 < 1e-6 and f.dof == 3 + 3 * 3 + 2 * 3 - 3 * 4 - 2
+
+
+def test_odometry_covariance_matches_monte_carlo():
+    """The first-order covariance of 8 bicycle steps (Bailey's noise) against 40,000 noisy draws, seed 7:
+    each variance within 5 % and each correlation within 0.02; in GTSAM's tangent space as well."""
+    sc = load_scenario("bailey")
+    q = sc.q_filter()
+    motion = MotionModel("bicycle", 4.0)
+    u, dt, steps = np.array([3.0, 0.2]), 0.025, 8
+    odo = Odometry(motion)
+    for _ in range(steps):
+        odo.add(float(u[0]), float(u[1]), q, dt)
+    rng = np.random.default_rng(7)
+    n = 40_000
+    poses = np.zeros((n, 3))
+    for _ in range(steps):
+        noise = rng.standard_normal((n, 2)) * np.sqrt(np.diag(q))
+        poses = motion.predict(poses, u[0] + noise[:, 0], u[1] + noise[:, 1], dt)
+    mc = np.cov(poses.T)
+    first = odo.cov[0]
+
+    def compare(a: np.ndarray, b: np.ndarray) -> None:
+        np.testing.assert_allclose(np.diag(a), np.diag(b), rtol=0.05)
+        ca = a / np.sqrt(np.outer(np.diag(a), np.diag(a)))
+        cb = b / np.sqrt(np.outer(np.diag(b), np.diag(b)))
+        np.testing.assert_allclose(ca, cb, atol=0.02)
+
+    compare(first, mc)
+    np.testing.assert_allclose(poses.mean(axis=0), odo.pose[0], atol=3e-3)
+    measured = odo.relative()
+    local = np.array([gtsam.Pose2.Logmap(measured.between(gtsam.Pose2(*p))) for p in poses.tolist()])
+    compare(odo.factor_covariance(), np.cov(local.T))
+
+
+def smoother_bytes(cfg: RunConfig, smoother: bool = False) -> dict[str, list[bytes]]:
+    out: dict[str, list[bytes]] = {}
+    run_offline(cfg, sink=lambda s, t, m: out.setdefault(t, []).append(codec.pack(m)), smoother=smoother)
+    return out
+
+
+@pytest.mark.parametrize("variant", ["isam2", "batch"])
+def test_the_smoother_alone_gives_the_same_bytes_twice(small_world, variant):
+    cfg = dataclasses.replace(short_config(small_world, seed=2), filter=filter_config(variant))
+    a, b = smoother_bytes(cfg), smoother_bytes(cfg)
+    assert a == b
+    assert len(a["smoother_pose"]) == len(a["metrics"]) == 217
+    assert len(a["smoother_path"]) == len(a["smoother_map"]) == 1 and len(a["summary"]) == 1
+    assert "pose" not in a and "particles" not in a
+
+
+def test_reprocess_with_the_smoother_beside_the_filter_reproduces_every_byte(small_world, tmp_path):
+    cfg = short_config(small_world, particles=5, seed=3)
+    rec = record_offline_run(cfg, tmp_path / "a", smoother=True)
+    summary = reprocess(rec, tmp_path / "b")
+    result = diff_recordings(rec, tmp_path / "b" / "run.mcap")
+    assert result.identical, result.describe()
+    assert set(messages.SMOOTHER_TOPICS) <= set(result.channels)
+    assert summary["smoother"]["final"] == BATCH and summary["smoother"]["scans_scored"] == 217
+
+
+def test_the_smoothers_messages_are_chunked(small_world):
+    """More scans than a chunk holds: the path comes in chunks of at most SMOOTHER_CHUNK poses."""
+    cfg = dataclasses.replace(short_config(small_world, seed=1, loops=5), filter=filter_config("isam2"))
+    out = smoother_bytes(cfg)
+    chunks = [codec.unpack(b) for b in out["smoother_path"]]
+    assert [c["chunk"] for c in chunks] == list(range(len(chunks))) and len(chunks) == 2
+    assert all(len(c["poses"]) <= messages.SMOOTHER_CHUNK for c in chunks)
+    assert np.concatenate([c["scans"] for c in chunks]).tolist() == list(range(len(out["smoother_pose"])))
+
+
+def scan_rms(cfg: RunConfig) -> tuple[float, dict]:
+    """FastSLAM's RMS position error at the scan times (from its metrics), and its summary."""
+    errs: list[float] = []
+
+    def sink(service: str, topic: str, msg: dict) -> None:
+        if topic == "metrics" and msg["pos_err"] is not None:
+            errs.append(msg["pos_err"])
+
+    s = run_offline(cfg, sink=sink)
+    return math.sqrt(float(np.mean(np.square(errs)))), s
+
+
+def test_isam2_online_beats_fastslam1_on_the_small_world(small_world):
+    """Seed 1, 1 lap, FastSLAM 1.0 with 100 particles: measured 0.384 m (iSAM2 online) against 0.541 m at the
+    scans (0.543 m over all steps). Not a law: on seed 2 FastSLAM 1.0 gives 0.177 m and iSAM2 0.183 m
+    (docs/results/smoother.md)."""
+    fs1, fs1_summary = scan_rms(short_config(small_world, particles=100, seed=1))
+    s = run_offline(dataclasses.replace(short_config(small_world, seed=1), filter=filter_config("isam2")))
+    assert s["rmse_position_m"] == s["smoother"]["online_rmse_position_m"]
+    assert s["rmse_position_m"] < fs1 and s["rmse_position_m"] < fs1_summary["rmse_position_m"]
+    assert 0.8 < s["smoother"]["chi2_per_dof"] < 1.2
+
+
+SHORT_WORLD = {
+    "description": "a short loop for the smoother's pipeline test",
+    "landmarks": [[10, -6], [25, -5], [32, 8], [18, 20], [2, 12]],
+    "waypoints": [[25, 0], [28, 14], [8, 14]],  # 828 steps, 103 scans
+}
+
+
+@pytest.mark.zenoh
+def test_run_with_the_smoother_over_zenoh_matches_offline(tmp_path):
+    world = tmp_path / "short.json"
+    world.write_text(json.dumps(SHORT_WORLD))
+    out = tmp_path / "run"
+    args = ["--world", str(world), "--loops", "1", "--particles", "5", "--seed", "2"]
+    p = swarmslam("run", *args, "--smoother", "--out", str(out), "--quiet", "--run", "smtest")
+    text, _ = p.communicate(timeout=120)
+    assert p.returncode == 0, text
+    s = json.loads((out / "summary.json").read_text())
+    assert s["messages_lost"] == 0 and s["messages_rejected"] == 0
+    assert s["smoother"]["scans_scored"] == s["scans"] > 0
+    rec = read_recording(out / "run.mcap")
+    topics = rec.topics()
+    assert topics["smoother_pose"] == topics["scan"] and topics["smoother_map"] == 1
+    offline = smoother_bytes(short_config(world, particles=5, seed=2), smoother=True)
+    for t in (*messages.SMOOTHER_TOPICS, "summary"):
+        assert [m.data for m in rec.by_topic(t)] == offline[t], t
