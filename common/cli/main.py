@@ -26,6 +26,7 @@ COMMANDS = [
     "monitor",
     "router",
     "experiment",
+    "world",
     "report",
     "bench",
 ]

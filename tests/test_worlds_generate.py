@@ -1,0 +1,133 @@
+"""World families: the same seed gives the same bytes, every loop is closed and drivable from the
+simulator's start pose, landmark counts and distances are what the family states, and an
+experiment over a family runs every configuration on each world, identified by its content."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swarmslam.common.cli import main as cli
+from swarmslam.common.config import Scenario
+from swarmslam.common.studies import experiment as E
+from swarmslam.common.studies import worlds as W
+from swarmslam.common.world import load_world
+from swarmslam.services.sim.step import compute_steering
+
+
+def test_same_seed_same_bytes_other_seed_other_world(tmp_path: Path) -> None:
+    a = [W.world_json(w) for w in W.generate_family("loops-clutter", 7, 4)]
+    b = [W.world_json(w) for w in W.generate_family("loops-clutter", 7, 4)]
+    assert a == b and len(set(a)) == 4
+    assert W.world_json(W.generate_world("loops-clutter", 8, 0)) != a[0]
+    for run in ("one", "two"):
+        assert (
+            cli.main(
+                ["world", "generate", "loops", "--seed", "3", "--count", "3", "--out", str(tmp_path / run), "--quiet"]
+            )
+            == 0
+        )
+    one = {p.name: p.read_bytes() for p in (tmp_path / "one").iterdir()}
+    assert one == {p.name: p.read_bytes() for p in (tmp_path / "two").iterdir()} and len(one) == 3
+    assert one["loops-s3-000.json"].decode() == W.world_json(W.generate_world("loops", 3, 0))
+
+
+def test_every_shape_occurs_and_files_load_as_worlds(tmp_path: Path) -> None:
+    shapes = {w["shape"] for w in W.generate_family("loops", 1, 24)}
+    assert shapes == set(W.SHAPES)
+    [path] = W.write_family("stars", 2, 1, tmp_path)
+    world = load_world(str(path))
+    d = json.loads(path.read_text())
+    np.testing.assert_array_equal(world.landmarks, np.array(d["landmarks"]))
+    assert (
+        E.world_source(str(path)).ident
+        == E.world_source(d).ident
+        == f"sha256:{W.world_id(d['landmarks'], d['waypoints'])}"
+    )
+
+
+def _drive(waypoints: np.ndarray) -> np.ndarray | None:
+    """The true path the simulator's waypoint follower drives (no noise), None if it orbits."""
+    sc = Scenario()
+    x, g, iwp, since, path = (0.0, 0.0, 0.0), 0.0, 0, 0, []
+    while True:
+        g2, iwp2 = compute_steering(
+            x, waypoints, iwp, sc.at_waypoint, g, math.radians(sc.steer_rate_deg), math.radians(sc.max_steer_deg), sc.dt
+        )
+        if iwp2 == -1:
+            return np.array(path)
+        since = 0 if iwp2 != iwp else since + 1
+        if since * sc.dt * sc.speed > 100:
+            return None
+        g, iwp = g2, iwp2
+        v = sc.speed * sc.dt
+        x = (x[0] + v * math.cos(g + x[2]), x[1] + v * math.sin(g + x[2]), x[2] + v * math.sin(g) / sc.wheelbase)
+        path.append(x[:2])
+
+
+@pytest.mark.parametrize("family", sorted(W.FAMILIES))
+def test_closed_drivable_loops_with_the_stated_landmarks(family: str) -> None:
+    fam = W.FAMILIES[family]
+    for w in W.generate_family(family, 5, 2):
+        wp, lm = np.array(w["waypoints"]), np.array(w["landmarks"])
+        f, p = w["features"], w["parameters"]
+        # closed: from the start pose (origin, heading +x) around and back to the origin
+        assert wp[-1].tolist() == [0.0, 0.0] and wp[0][0] > 0 and abs(wp[0][1]) < 0.2 * wp[0][0] + 0.5
+        gaps = np.hypot(*np.diff(np.vstack([[0.0, 0.0], wp]), axis=0).T)
+        assert np.all(np.abs(gaps - W.WAYPOINT_SPACING_M) < 0.35 * W.WAYPOINT_SPACING_M), gaps
+        assert f["min_turn_radius_m"] >= 0.9 * W.MIN_TURN_RADIUS_M
+        assert abs(f["loop_length_m"] - gaps.sum()) < 0.02 * f["loop_length_m"]
+        driven = _drive(wp)
+        assert driven is not None, f"{w['name']}: the vehicle orbits a waypoint"
+        assert np.hypot(*driven[-1]) < 1.5  # back at the start
+        ring = W._resample_closed(wp, 4000)
+        assert W._distance_to_path(driven[::10], ring).max() < 1.0  # it stays on the loop
+        # landmarks: the stated density per 100 m (within 5 %, a few redraws may give up), at the stated distance
+        n_path, n_clutter = f["path_landmarks"], f["clutter_landmarks"]
+        assert len(lm) == n_path + n_clutter
+        expected = max(3, round(p["density_per_100m"] * f["loop_length_m"] / 100))
+        assert 0.95 * expected <= n_path <= expected
+        lo, hi = fam.distance
+        d = W._distance_to_path(lm[:n_path], ring)  # to the waypoints' chords: up to s^2 / 8R = 0.8 m off the curve
+        assert d.min() >= 0.8 * lo - 1.0 and d.max() <= hi + 1.0, (d.min(), d.max())
+        sep = np.hypot(*(lm[:n_path, None] - lm[None, :n_path]).transpose(2, 0, 1)) + np.eye(n_path) * 1e9
+        assert sep.min() >= W.MIN_LANDMARK_SEPARATION_M - 1e-3
+        if fam.clutter == (0.0, 0.0):
+            assert n_clutter == 0
+        else:
+            assert n_clutter > 0
+            assert W._distance_to_path(lm[n_path:], ring).min() >= fam.clutter_clearance - 1.0
+
+
+def test_family_names_and_counts_are_checked() -> None:
+    assert W.parse_family("loops:6") == ("loops", 6)
+    for bad in ("loops", "loops:0", "nope:3", "loops:x"):
+        with pytest.raises(ValueError, match="FAMILY:N"):
+            W.parse_family(bad)
+    with pytest.raises(ValueError, match="unknown world family"):
+        W.generate_world("nope", 1, 0)
+
+
+def test_an_experiment_over_a_family_pairs_by_world_and_seed(tmp_path: Path) -> None:
+    specs = E.make_specs(["bailey"], ["fastslam1"], [5], runs=1)
+    res = E.run_experiment(specs, tmp_path, worlds="ellipses:2", loops=1, workers=0, progress=False)
+    assert (res.ran, res.failed) == (2, 0), res.failures
+    rows = E.load_rows(tmp_path)
+    assert sorted(r["world_name"] for r in rows) == ["ellipses-s1-000", "ellipses-s1-001"]
+    assert len({r["world"] for r in rows}) == 2 and all(r["world"].startswith("sha256:") for r in rows)
+    files = sorted((tmp_path / E.WORLDS_DIR).glob("*.json"))
+    assert [E.world_source(str(p)).ident for p in files] == [
+        r["world"] for r in sorted(rows, key=lambda r: r["world_name"])
+    ]
+    for r in rows:
+        w = json.loads((tmp_path / E.WORLDS_DIR / f"{r['world_name']}.json").read_text())
+        assert r["loop_length_m"] == pytest.approx(w["features"]["loop_length_m"], rel=0.03)
+        assert r["landmarks_in_view_mean"] > 0.5
+    again = E.run_experiment(specs, tmp_path, worlds="ellipses:2", loops=1, workers=0, progress=False)
+    assert (again.ran, again.skipped) == (0, 2)
+    with pytest.raises(ValueError, match="not both"):
+        E.run_experiment(specs, tmp_path, world="small", worlds="ellipses:2", workers=0, progress=False)
