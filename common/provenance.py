@@ -8,6 +8,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from swarmslam.common.recording import FORMAT_VERSION
+
 PACKAGES = ("swarmslam", "numpy", "scipy", "numba", "llvmlite", "msgpack", "mcap", "eclipse-zenoh")
 
 
@@ -43,4 +45,10 @@ def git_revision() -> str:
 
 def provenance(config: dict[str, Any], created_by: str) -> dict[str, Any]:
     """The metadata record of a recording."""
-    return {"config": config, "versions": versions(), "git_revision": git_revision(), "created_by": created_by}
+    return {
+        "config": config,
+        "format_version": FORMAT_VERSION,
+        "versions": versions(),
+        "git_revision": git_revision(),
+        "created_by": created_by,
+    }

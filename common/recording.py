@@ -91,6 +91,24 @@ class RecordedMessage:
     data: bytes
 
 
+FORMAT_VERSION = 1
+"""The message format this code writes and reads: the metadata's ``format_version``
+(docs/formats.md, "Format versions"). A recording without one predates the field; its streams are
+format 1's."""
+
+
+class FormatError(ValueError):
+    """A recording in a message format this installation cannot read (newer, or no migration)."""
+
+
+def recording_format(metadata: dict[str, Any]) -> int:
+    """The format version a recording's metadata names (1 when it names none)."""
+    v = metadata.get("format_version", 1)
+    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+        raise FormatError(f"format_version {v!r} in the metadata is not a positive integer")
+    return v
+
+
 @dataclass
 class Recording:
     """What ``read_recording`` found: metadata, messages in file order, and whether it was salvaged."""
@@ -112,11 +130,39 @@ class Recording:
         return [m for m in self.messages if m.topic == topic]
 
 
+MIGRATIONS: dict[int, Callable[[Recording], Recording]] = {}
+"""``MIGRATIONS[k]`` rewrites a format-k recording's messages as format k+1 (in memory): a format
+change adds one, so older recordings still reprocess."""
+
+
+def upgrade_format(rec: Recording) -> Recording:
+    """``rec`` in ``FORMAT_VERSION``, through ``MIGRATIONS``; FormatError, saying which version wrote
+    it and what to do, when it is newer than this code or a migration is missing."""
+    v = recording_format(rec.metadata)
+    if v > FORMAT_VERSION:
+        raise FormatError(
+            f"{rec.path} is in message format {v}, newer than this swarmslam reads ({FORMAT_VERSION}): "
+            f"upgrade swarmslam (the recording was written by git revision {rec.metadata.get('git_revision', '?')})"
+        )
+    while v < FORMAT_VERSION:
+        if v not in MIGRATIONS:
+            raise FormatError(
+                f"{rec.path} is in message format {v}; this swarmslam reads format {FORMAT_VERSION} and "
+                f"has no migration from {v}: reprocess it with the revision that wrote it "
+                f"({rec.metadata.get('git_revision', '?')}), or record it again"
+            )
+        rec = MIGRATIONS[v](rec)
+        v += 1
+        rec.metadata = {**rec.metadata, "format_version": v}
+    return rec
+
+
 def read_recording(
     path: str | Path,
     topics: Iterable[str] | None = None,
     warn: bool = True,
     select: Callable[[str, int], bool] | None = None,
+    upgrade: bool = True,
 ) -> Recording:
     """Read a recording linearly; a truncated or damaged file is read up to its last complete chunk.
 
@@ -126,7 +172,9 @@ def read_recording(
     common/runtime/resume.py). ``salvaged_bytes`` is where the last complete record
     ends, ``complete`` is False when the read stopped before the footer; then a SalvageWarning
     says how many messages and bytes were kept. Raises NotMcapError (a ValueError) for a file that
-    is not MCAP, including an empty one, and FileNotFoundError for a missing one.
+    is not MCAP, including an empty one, and FileNotFoundError for a missing one. ``upgrade``
+    (default) reads an older message format through its migrations, and raises FormatError for
+    one it cannot read (``upgrade_format``); ``swarmslam info`` reads as is.
     """
     path = Path(path)
     if not path.is_file():
@@ -175,7 +223,7 @@ def read_recording(
             SalvageWarning,
             stacklevel=2,
         )
-    return rec
+    return upgrade_format(rec) if upgrade else rec
 
 
 def iter_inputs(rec: Recording, topics: tuple[str, ...]) -> Iterator[RecordedMessage]:

@@ -14,7 +14,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import warnings
 from pathlib import Path
 
@@ -25,10 +24,18 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from swarmslam.common import codec, messages
+from swarmslam.common import recording as recording_module
 from swarmslam.common.cli import main as cli
 from swarmslam.common.cli.options import add_run_options, config_from_args
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
-from swarmslam.common.recording import NotMcapError, RecordedMessage, Recording
+from swarmslam.common.recording import (
+    FORMAT_VERSION,
+    FormatError,
+    NotMcapError,
+    RecordedMessage,
+    Recording,
+    RecordingWriter,
+)
 from swarmslam.common.tools.replay import (
     RECORDING_NAME,
     SUMMARY_NAME,
@@ -44,6 +51,7 @@ from swarmslam.common.tools.replay import (
     reprocess,
     write_offline_recording,
 )
+from tests.waiting import wait_until
 
 WORLD = {
     "landmarks": [[10, -8], [30, -8], [50, 8], [50, 32], [30, 48], [10, 48], [-8, 30], [-8, 10], [20, 20], [30, 25]],
@@ -211,11 +219,13 @@ def test_sigkilled_writer_leaves_a_salvageable_file(cfg: RunConfig, tmp_path: Pa
 
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, str(path), cfg.to_json()])
+
+    def written() -> bool:
+        assert proc.poll() is None, "the writer ended before it could be killed"
+        return path.exists() and path.stat().st_size >= 30_000
+
     try:
-        deadline = time.monotonic() + 20
-        while (not path.exists() or path.stat().st_size < 30_000) and time.monotonic() < deadline:
-            assert proc.poll() is None, "the writer ended before it could be killed"
-            time.sleep(0.02)
+        wait_until(written, 120, "30 kB written")  # however loaded the machine
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
@@ -353,3 +363,54 @@ def test_diff_tells_last_bit_float_differences_from_real_ones():
     assert _last_bits(msg(x), msg(near))
     assert not _last_bits(msg(x), msg(far))
     assert max_ulps(x, far) > LAST_BITS_ULPS
+
+
+def _rewrite_format(src: Path, dst: Path, version: int | None) -> None:
+    """A copy of ``src`` whose metadata names ``version`` (None: no format_version at all)."""
+    rec = load_recording(src, upgrade=False)
+    meta = {k: v for k, v in rec.metadata.items() if k != "format_version"}
+    if version is not None:
+        meta["format_version"] = version
+    w = RecordingWriter(dst, meta)
+    for m in rec.messages:
+        w.write(m.topic, m.data, m.log_time, m.sequence)
+    w.finish()
+
+
+def test_recordings_carry_their_format_version(recorded: Path, tmp_path: Path, capsys) -> None:
+    """New recordings name the format; an unversioned one reads as format 1 and reprocesses; a newer
+    one is refused saying which version and what to do; a missing migration is refused too."""
+    rec = load_recording(recorded)
+    assert rec.metadata["format_version"] == FORMAT_VERSION == 1
+    old = tmp_path / "unversioned.mcap"
+    _rewrite_format(recorded, old, None)
+    assert cli.main(["info", str(old)]) == 0
+    assert "format      1 (unversioned" in capsys.readouterr().out
+    s = reprocess(old, tmp_path / "re", record=False)
+    assert s["inputs_complete"]
+    newer = tmp_path / "newer.mcap"
+    _rewrite_format(recorded, newer, FORMAT_VERSION + 1)
+    with pytest.raises(FormatError, match=f"message format {FORMAT_VERSION + 1}, newer than this swarmslam"):
+        reprocess(newer, tmp_path / "re2")
+    assert cli.main(["reprocess", str(newer), "--out", str(tmp_path / "re3")]) != 0
+    assert "upgrade swarmslam" in capsys.readouterr().err
+    assert cli.main(["info", str(newer)]) == 0  # info reads any version, and says which
+    assert f"format      {FORMAT_VERSION + 1} (this swarmslam reads {FORMAT_VERSION})" in capsys.readouterr().out
+
+
+def test_an_older_format_goes_through_its_migration(recorded: Path, tmp_path: Path, monkeypatch) -> None:
+    calls = []
+
+    def to_next(rec: Recording) -> Recording:
+        calls.append(len(rec.messages))
+        return rec
+
+    monkeypatch.setattr(recording_module, "FORMAT_VERSION", 3)
+    monkeypatch.setattr(recording_module, "MIGRATIONS", {2: to_next})
+    two, one = tmp_path / "v2.mcap", tmp_path / "v1.mcap"
+    _rewrite_format(recorded, two, 2)
+    _rewrite_format(recorded, one, 1)
+    rec = recording_module.read_recording(two)
+    assert calls and rec.metadata["format_version"] == 3
+    with pytest.raises(FormatError, match="has no migration from 1"):
+        recording_module.read_recording(one)

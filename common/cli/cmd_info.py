@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from swarmslam.common.recording import Recording
+from swarmslam.common.recording import FORMAT_VERSION, Recording
 from swarmslam.common.tools.replay import channel_infos, load_recording
 
 CONFIG_SHOWN = [
@@ -76,11 +76,16 @@ def describe(rec: Recording, full_config: bool = False) -> str:
     lines.append("configuration")
     for label, path in CONFIG_SHOWN:
         lines.append(f"  {label:12s} {_get(cfg, path)}")
+    fmt = meta.get("format_version")
+    lines.append(
+        f"format      {fmt if fmt is not None else '1 (unversioned: written before format versions)'}"
+        f" (this swarmslam reads {FORMAT_VERSION})"
+    )
     lines.append(f"created by  {meta.get('created_by', 'unknown')}")
     lines.append(f"git         {meta.get('git_revision', 'unknown')}")
     versions = meta.get("versions") or {}
     lines.append("versions    " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items())))
-    for k in sorted(set(meta) - {"config", "created_by", "git_revision", "versions"}):
+    for k in sorted(set(meta) - {"config", "created_by", "format_version", "git_revision", "versions"}):
         lines.append(f"{k:11s} {meta[k]}")
     if full_config:
         lines.append(json.dumps(cfg, indent=2, sort_keys=True))
@@ -88,6 +93,6 @@ def describe(rec: Recording, full_config: bool = False) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    rec = load_recording(args.file, warn=False)  # the status line reports the salvage
+    rec = load_recording(args.file, warn=False, upgrade=False)  # the status line reports the salvage
     print(describe(rec, args.full_config))
     return 0
