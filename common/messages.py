@@ -152,7 +152,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "final": S,
         "scans": A("i8", "N"),
         "steps": A("i8", "N"),
-        "t": A("f8", "N"),
+        "times": A("f8", "N"),
         "poses": A("f8", "N", 3),
     },
     "smoother_map": {"chunk": I, "chunks": I, "final": S, "ids": A("i8", "N"), "mean": A("f8", "N", 2), "stats": D},

@@ -12,6 +12,9 @@ buffered and go out with the next scan, so the cost per message stays small at 4
 - ``map/landmarks/true`` and ``map/waypoints``: the world (static);
 - ``map/path/true``, ``map/path/estimated``: the true and the estimated (weighted-mean) path, one
   segment per scan joined to the previous one; the blueprint shows every segment up to the cursor;
+- ``map/path/smoother_online``: the smoother's online estimate, one segment per scan, and
+  ``map/path/smoothed/<chunk>``, ``map/landmarks/smoothed/<chunk>``: its smoothed path and map,
+  static, once it has published them (``swarmslam run --smoother``);
 - ``map/vehicle/true``, ``map/vehicle/estimated``: vehicle arrows, one wheelbase long, per scan;
 - ``map/particles``: the particle positions at each scan, coloured by weight;
 - ``map/scan``: the scan as rays from the estimated pose;
@@ -58,6 +61,9 @@ EST_LANDMARKS = "map/landmarks/estimated"
 WAYPOINTS = "map/waypoints"
 TRUE_PATH = "map/path/true"
 EST_PATH = "map/path/estimated"
+SMOOTHER_PATH = "map/path/smoother_online"  # the smoother's online estimate, scan by scan
+SMOOTHED_PATH = "map/path/smoothed"  # its smoothed path after the last scan, one entity per chunk
+SMOOTHED_LANDMARKS = "map/landmarks/smoothed"  # its smoothed map, one entity per chunk
 TRUE_VEHICLE = "map/vehicle/true"
 EST_VEHICLE = "map/vehicle/estimated"
 PARTICLES = "map/particles"
@@ -78,6 +84,8 @@ FLUSH_TIMEOUT_S = 30.0  # close() waits at most this long for the sinks
 GREY = (150, 150, 150)
 WHITE = (230, 230, 230)
 ORANGE = (255, 140, 0)
+GREEN = (40, 200, 120)
+BLUE = (80, 160, 255)
 LIGHT_ORANGE = (255, 200, 120)
 CYAN = (0, 190, 255)
 GREEN = (80, 200, 120)
@@ -346,6 +354,8 @@ class RerunBridge:
         self.r_true: np.ndarray | None = None
         self.true_trail = _Trail()
         self.est_trail = _Trail()
+        self.smoother_trail = _Trail()
+        self.smoothed_last: np.ndarray | None = None  # the previous chunk's last point, to join the next
         self.true_pose: np.ndarray | None = None
         self.poses: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.scans_waiting: dict[int, dict[str, Any]] = {}  # scans by step, waiting for their pose estimate
@@ -372,6 +382,7 @@ class RerunBridge:
         for path, colour, radius in (
             (TRUE_PATH, WHITE, line),
             (EST_PATH, ORANGE, line),
+            (SMOOTHER_PATH, GREEN, line),
             (SCAN_RAYS, (0, 190, 255, 150), rr.Radius.ui_points(0.8)),
         ):
             self.rec.log(path, rr.LineStrips2D.from_fields(colors=[colour], radii=[radius]), static=True)
@@ -468,6 +479,7 @@ class RerunBridge:
             )
         self.true_trail.add(msg["start_pose"])
         self.est_trail.add(msg["start_pose"])
+        self.smoother_trail.add(msg["start_pose"])
         self._event(f"world {msg['name']!r}: {len(lm)} landmarks, {len(wp)} waypoints", "INFO", 0)
 
     def _truth(self, msg: dict[str, Any]) -> None:
@@ -528,6 +540,31 @@ class RerunBridge:
         self._at(scan, t)
         self.rec.log(EST_PATH, rr.LineStrips2D([seg]))
         self.rec.log(EST_VEHICLE, self._arrow(pose))
+
+    def _smoother_pose(self, msg: dict[str, Any]) -> None:
+        """The smoother's online estimate: its path grows scan by scan, beside the filter's."""
+        self.smoother_trail.add(msg["pose"])
+        seg = self.smoother_trail.take()
+        if seg is not None and len(seg) > 1:
+            self._at(msg["scan"], msg["t"])
+            self.rec.log(SMOOTHER_PATH, rr.LineStrips2D([seg]))
+
+    def _smoother_path(self, msg: dict[str, Any]) -> None:
+        """A chunk of the smoothed path, drawn once after the last scan (static: it is the whole run's)."""
+        xy = np.asarray(msg["poses"], dtype=np.float64).reshape(-1, 3)[:, :2]
+        if self.smoothed_last is not None:
+            xy = np.vstack([self.smoothed_last[None, :], xy])
+        if len(xy):
+            self.smoothed_last = xy[-1]
+        if len(xy) > 1:
+            strip = rr.LineStrips2D([xy], colors=[BLUE], radii=[rr.Radius.ui_points(1.0)])
+            self.rec.log(f"{SMOOTHED_PATH}/{msg['chunk']}", strip, static=True)
+
+    def _smoother_map(self, msg: dict[str, Any]) -> None:
+        """A chunk of the smoothed map (static, as the smoothed path)."""
+        mean = np.asarray(msg["mean"], dtype=np.float64).reshape(-1, 2)
+        points = rr.Points2D(mean, colors=[BLUE], radii=[rr.Radius.ui_points(3.0)])
+        self.rec.log(f"{SMOOTHED_LANDMARKS}/{msg['chunk']}", points, static=True)
 
     def _particles(self, msg: dict[str, Any]) -> None:
         k = msg["scan"]
@@ -665,6 +702,9 @@ class RerunBridge:
         "end": _end,
         "summary": _summary,
         "status": _status,
+        "smoother_pose": _smoother_pose,
+        "smoother_path": _smoother_path,
+        "smoother_map": _smoother_map,
     }
 
 

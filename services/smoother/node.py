@@ -152,7 +152,7 @@ class SmootherNode:
                         "final": self.final,
                         "scans": np.arange(a, b, dtype=np.int64),
                         "steps": steps[a:b],
-                        "t": times[a:b],
+                        "times": times[a:b],
                         "poses": f.path[a:b],
                     },
                 )
