@@ -131,3 +131,47 @@ def test_an_experiment_over_a_family_pairs_by_world_and_seed(tmp_path: Path) -> 
     assert (again.ran, again.skipped) == (0, 2)
     with pytest.raises(ValueError, match="not both"):
         E.run_experiment(specs, tmp_path, world="small", worlds="ellipses:2", workers=0, progress=False)
+
+
+def _pairs(logs_by_world: dict[str, list[float]]) -> dict[str, list[tuple[int, float, float]]]:
+    """Synthetic pairs with the given log-ratios: B = 2 m, A = 2 m x exp(log-ratio)."""
+    return {w: [(s, 2.0 * math.exp(v), 2.0) for s, v in enumerate(logs)] for w, logs in logs_by_world.items()}
+
+
+def test_the_grouped_test_on_a_known_answer() -> None:
+    from swarmslam.common.studies import grouped as G
+    from swarmslam.common.studies import report as R
+
+    spread = [-0.1, -0.05, 0.0, 0.05, 0.1]
+    # every world better by a factor about 0.8: the exact Wilcoxon and sign test of 6 worlds give 2 / 2^6
+    better = _pairs({f"w{i}": [math.log(0.8) + 0.01 * i + d for d in spread] for i in range(6)})
+    g = G.grouped_comparison(better)
+    assert (g.worlds, g.pairs, g.worlds_won) == (6, 30, 6)
+    assert g.across_p == pytest.approx(2 / 64) and g.sign_p == pytest.approx(2 / 64)
+    assert g.gain == pytest.approx(0.8 * math.exp(0.025), rel=1e-9) and g.ci[1] < 1
+    assert R.grouped_verdict(g).label == "confirmed"
+    assert G.grouped_comparison(better).ci == g.ci  # a fixed bootstrap seed
+    # one world wins all of its 40 seeds, five others are even: the pairs as if independent say "better",
+    # the test over worlds does not, and the interval over worlds covers 1
+    one = {"big": [math.log(0.5) + 0.001 * k for k in range(40)]}
+    one |= {f"even{i}": [(-1) ** i * 0.01 + d for d in spread] for i in range(5)}
+    g = G.grouped_comparison(_pairs(one))
+    assert g.naive_p < 1e-4 and g.across_p > 0.3 and g.ci[0] < 1 < g.ci[1]
+    assert R.grouped_verdict(g).label == "inconclusive"
+    # the stratified signed-rank statistic by hand: strata [1, 2, 3] twice, W+ = 6 against 3, var 3.5, weights 1/4
+    z = 2 * 0.25 * 3 / math.sqrt(2 * 0.25**2 * 3.5)
+    from scipy import stats
+
+    assert G.stratified_signed_rank_p([np.array([1.0, 2, 3])] * 2) == pytest.approx(2 * stats.norm.sf(z))
+
+
+def test_the_report_gives_per_world_and_pooled_verdicts(tmp_path: Path) -> None:
+    from swarmslam.common.studies import report as R
+
+    specs = E.make_specs(["bailey"], ["fastslam1", "pso"], [5], runs=1)
+    E.run_experiment(specs, tmp_path, worlds="ellipses:2", loops=1, workers=0, progress=False)
+    rep = R.build_report(tmp_path)
+    text = rep.path.read_text()
+    assert "## Many worlds" in text and "pso against fastslam1, M = 5, scenario bailey" in text
+    assert "ellipses-s1-000" in text and "ellipses-s1-001" in text and "2 worlds (< 5)" in text
+    assert (tmp_path / "figures" / "worlds_gain_bailey_pso_m5.png").exists()

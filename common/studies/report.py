@@ -237,6 +237,7 @@ class ExperimentData:
         self.methods = [m for m, _ in sorted(methods, key=lambda mv: (variant_rank.get(mv[1], 99), mv[0]))]
         self.variant_of = {r["method"]: r["variant"] for r in self.rows}
         self.particles = sorted({r["particles"] for r in self.rows})
+        self.worlds = sorted({r["world"] for r in self.rows})
         self._traces: dict[str, dict[str, np.ndarray] | None] = {}
 
     def group(self, scenario: str, method: str, particles: int) -> list[dict[str, Any]]:
@@ -253,7 +254,8 @@ class ExperimentData:
 
     def by_seed(self, scenario: str, method: str, particles: int, metric: str | Callable[[dict], Any]) -> dict:
         get = metric if callable(metric) else (lambda r: r[metric])
-        return {r["seed"]: get(r) for r in self.group(scenario, method, particles)}
+        pair = (lambda r: (r["world"], r["seed"])) if len(self.worlds) > 1 else (lambda r: r["seed"])  # noqa: E731
+        return {pair(r): get(r) for r in self.group(scenario, method, particles)}
 
     def trace(self, key: str) -> dict[str, np.ndarray] | None:
         if key not in self._traces:
@@ -1085,6 +1087,7 @@ def build_report(
     parts.append(f"\n**Verdict rule.** {VERDICT_RULE}\n\n")
     for c in claims:
         parts.append(f"## Claim {c.title}\n\nVerdict: {c.verdict.md()} ({c.verdict.reason}).\n\n{c.body}\n")
+    parts.append(worlds_section(data, baseline, fig))
     parts.append(_overview(data, groups))
     parts.append(_figures_by_scenario(data, fig))
     parts.append(_failures(data))
@@ -1164,6 +1167,208 @@ def _scenario_table(data: ExperimentData) -> str:
     return _table(
         ["scenario", "range (m)", "σr (m)", "σθ (deg)", "filter's initial R", "σv", "σγ (deg)", "loops"], rows
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Many worlds: per-world and pooled verdicts, pairs by (world, seed)
+
+WORLD_FEATURE_LABELS = (
+    ("landmarks_in_view_mean", "landmarks in view per scan"),
+    ("loop_length_m", "loop length (m)"),
+    ("revisit_interval_s", "revisit interval (s)"),
+)
+WORLDS_RULE = (
+    "Pairs are (world, seed); per pair the ratio RMSE(method) / RMSE(baseline), per world the median over "
+    "its seeds. The pooled verdict takes the world as the unit: **confirmed** (the method is better across "
+    f"worlds) when the Wilcoxon signed-rank test of the world medians gives p < {ALPHA} and the hierarchical "
+    "bootstrap 95 % interval of their geometric mean (worlds, then seeds within each, resampled) lies below 1; "
+    f"**not confirmed** when the same holds the other way, or when p ≥ {ALPHA} over at least {POWER_PAIRS} "
+    f"worlds; **inconclusive** otherwise (also with fewer than {MIN_PAIRS} worlds). Per world, the seeds are "
+    "judged by the comparison rule above. The stratified signed-rank test (worlds as strata) asks whether there "
+    "is an effect within these worlds; the naive test of all pairs, which ignores the grouping, is shown for "
+    "comparison only."
+)
+
+
+def grouped_verdict(g: Any) -> Verdict:
+    """The pooled verdict over worlds of a :class:`~swarmslam.common.studies.grouped.GroupedStats`."""
+    if g.worlds < MIN_PAIRS:
+        return Verdict("inconclusive", f"{g.worlds} worlds (< {MIN_PAIRS})")
+    lo, hi = g.ci
+    if g.across_p < ALPHA and hi < 1:
+        return Verdict("confirmed", f"better in {g.worlds_won:g} of {g.worlds} worlds, p = {_p(g.across_p)}")
+    if g.across_p < ALPHA and lo > 1:
+        return Verdict("not confirmed", f"worse: better in {g.worlds_won:g} of {g.worlds} worlds, p = {_p(g.across_p)}")
+    if g.worlds >= POWER_PAIRS:
+        return Verdict("not confirmed", f"no significant difference over {g.worlds} worlds (p = {_p(g.across_p)})")
+    return Verdict("inconclusive", f"no significant difference over {g.worlds} worlds (p = {_p(g.across_p)})")
+
+
+def _world_info(data: ExperimentData) -> dict[str, dict[str, Any]]:
+    """Per world id: its name, and its shape and parameters where DIR/worlds/ holds its file."""
+    import json
+
+    names = {r["world"]: r.get("world_name") or world_label(r["world"]) for r in data.rows}
+    info: dict[str, dict[str, Any]] = {w: {"name": n} for w, n in names.items()}
+    by_name = {n: w for w, n in names.items()}
+    for path in sorted((data.out / "worlds").glob("*.json")):
+        w = by_name.get(path.stem)
+        if w is not None:
+            d = json.loads(path.read_text())
+            info[w].update(shape=d.get("shape", "?"), parameters=d.get("parameters", {}))
+    return info
+
+
+def _world_features(rows: Iterable[dict[str, Any]]) -> dict[str, dict[str, float | None]]:
+    """Per world: the median over its runs of each world feature (the simulator's: equal per seed)."""
+    by_world: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        by_world.setdefault(r["world"], []).append(r)
+    out = {}
+    for w, rs in by_world.items():
+        vals = {k: [r[k] for r in rs if r.get(k) is not None] for k, _ in WORLD_FEATURE_LABELS}
+        out[w] = {k: (float(np.median(v)) if v else None) for k, v in vals.items()}
+    return out
+
+
+def worlds_section(data: ExperimentData, base: str, fig: Figures, metric: str = "rmse_position_m") -> str:
+    """Per-world and pooled verdicts of every method against ``base`` (empty for a single world)."""
+    from swarmslam.common.studies.grouped import feature_correlations, grouped_comparison, pair_by_world
+
+    if len(data.worlds) < 2 or base not in data.methods:
+        return ""
+    info = _world_info(data)
+    parts = [
+        f"## Many worlds\n\n{len(data.worlds)} worlds ({data.meta.get('world', '?')}). {WORLDS_RULE}\n\n",
+    ]
+    summary_rows = []
+    for sc in data.scenarios:
+        for m in data.particles:
+            for meth in data.methods:
+                if meth == base or not data.group(sc, meth, m) or not data.group(sc, base, m):
+                    continue
+                a, b = data.group(sc, meth, m), data.group(sc, base, m)
+                pairs = pair_by_world(a, b, metric)
+                if not pairs:
+                    continue
+                g = grouped_comparison(pairs)
+                v = grouped_verdict(g)
+                feats = _world_features(a + b)
+                corr = feature_correlations(g.world_median_ratio, feats, [k for k, _ in WORLD_FEATURE_LABELS])
+                title = f"{meth} against {base}, M = {m}, scenario {sc}"
+                summary_rows.append(
+                    [title, v.md(), f"{g.worlds_won:g}/{g.worlds}", f"{g.pairs_won:g}/{g.pairs}", _f(g.gain),
+                     f"{_f(g.ci[0])}-{_f(g.ci[1])}", _p(g.across_p), _p(g.within_p), _p(g.naive_p)]
+                )  # fmt: skip
+                parts.append(f"### {title}\n\nPooled verdict: {v.md()} ({v.reason}).\n\n")
+                parts.append(
+                    _table(
+                        [
+                            "worlds won",
+                            "pairs won",
+                            "gain (geo. mean of world medians)",
+                            "95 % CI (hier. bootstrap)",
+                            "across worlds: Wilcoxon p",
+                            "sign test p",
+                            "within worlds: stratified p",
+                            "naive p (all pairs)",
+                        ],
+                        [
+                            [
+                                f"{g.worlds_won:g}/{g.worlds}",
+                                f"{g.pairs_won:g}/{g.pairs}",
+                                _f(g.gain),
+                                f"{_f(g.ci[0])}-{_f(g.ci[1])}",
+                                _p(g.across_p),
+                                _p(g.sign_p),
+                                _p(g.within_p),
+                                _p(g.naive_p),
+                            ]
+                        ],
+                    )  # fmt: skip
+                )
+                body = []
+                for w, ps in pairs.items():
+                    per = paired_stats({s: x for s, x, _ in ps}, {s: y for s, _, y in ps})
+                    f = feats.get(w, {})
+                    body.append(
+                        [info[w]["name"], info[w].get("shape", "?"), _f(f.get("loop_length_m"), 0),
+                         _f(f.get("landmarks_in_view_mean")), _f(f.get("revisit_interval_s"), 0), str(per.n),
+                         f"{per.win_rate * per.n:g}", _f(g.world_median_ratio[w]), _p(per.wilcoxon_p),
+                         comparison_verdict(per).md()]
+                    )  # fmt: skip
+                parts.append("\nPer world (ratio = RMSE of the method / RMSE of the baseline, median over seeds):\n\n")
+                parts.append(
+                    _table(
+                        [
+                            "world",
+                            "shape",
+                            "loop (m)",
+                            "in view",
+                            "revisit (s)",
+                            "pairs",
+                            "won",
+                            "median ratio",
+                            "Wilcoxon p",
+                            "verdict",
+                        ],
+                        body,
+                    )  # fmt: skip
+                )
+                parts.append(
+                    "\nWhich world features go with the gain (Spearman's ρ over worlds, of the log ratio):\n\n"
+                )
+                parts.append(
+                    _table(
+                        ["feature", "ρ", "p", "worlds"],
+                        [[label, _f(corr[k][0]), _p(corr[k][1]), str(corr[k][2])] for k, label in WORLD_FEATURE_LABELS],
+                    )
+                )
+                path = _world_gain_figure(
+                    fig, f"worlds_gain_{sc}_{meth.replace('/', '-')}_m{m}.png", title, pairs, feats
+                )
+                parts.append(_img(path, f"paired gain against world features, {title}"))
+    if summary_rows:
+        head = ["comparison", "pooled verdict", "worlds won", "pairs won", "gain", "95 % CI", "across p", "within p",
+                "naive p"]  # fmt: skip
+        parts.insert(1, "Summary:\n\n" + _table(head, summary_rows) + "\n")
+    return "".join(parts)
+
+
+def _world_gain_figure(
+    fig: Figures,
+    name: str,
+    title: str,
+    pairs: dict[Any, list[tuple[int, float, float]]],
+    feats: dict[str, dict[str, float | None]],
+) -> str | None:
+    """The paired ratio per pair (dots) and per world (median, quartiles) against each world feature."""
+
+    def draw() -> Figure:
+        from matplotlib.ticker import FuncFormatter
+
+        f = _figure(4.0 * len(WORLD_FEATURE_LABELS), 3.4)
+        axes = f.subplots(1, len(WORLD_FEATURE_LABELS), sharey=True)
+        for ax, (key, label) in zip(axes, WORLD_FEATURE_LABELS, strict=True):
+            for w, ps in pairs.items():
+                x = feats.get(w, {}).get(key)
+                if x is None:
+                    continue
+                ratio = np.array([a / b for _, a, b in ps])
+                q1, med, q3 = np.percentile(ratio, [25, 50, 75])
+                ax.scatter(np.full(len(ratio), x), ratio, s=8, color="tab:gray", alpha=0.4, linewidths=0)
+                ax.errorbar([x], [med], yerr=[[med - q1], [q3 - med]], fmt="o", color="tab:red", ms=5, capsize=3)
+            ax.axhline(1.0, color="k", lw=0.8, ls="--")
+            ax.set_yscale("log")
+            ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[-1] in "25" else ""))
+            ax.set_xlabel(label)
+            ax.grid(alpha=0.3)
+        axes[0].set_ylabel("RMSE ratio, method / baseline")
+        f.suptitle(f"{title}: per pair (grey) and per world (median, quartiles)", fontsize=10)
+        return f
+
+    return fig._once(name, draw)
 
 
 def _overview(data: ExperimentData, groups: list[dict[str, Any]]) -> str:
