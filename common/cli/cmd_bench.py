@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -127,6 +129,13 @@ def register(sub: Any) -> None:
     p.add_argument("--skip-map-scaling", action="store_true", help="do not run the map-size scaling cases")
     p.add_argument("--json", metavar="PATH", help="write the full report as JSON here (default: bench.json)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--compare",
+        metavar="REV",
+        help="also bench git revision REV (a commit, tag or branch of this checkout, from the layout with "
+        "common/cli/main.py on) with the same options, each in a child process, and print both tables and "
+        "the ratios new/old; --json then holds both reports",
+    )
     p.set_defaults(func=run)
 
 
@@ -167,7 +176,30 @@ def options_from_args(args: argparse.Namespace) -> B.BenchOptions:
     )
 
 
+def run_compare(args: argparse.Namespace) -> int:
+    """``--compare REV``: the older revision's bench, then this one's, then the ratios."""
+    from swarmslam.common.studies import bench_compare as C
+    from swarmslam.common.world import data_root
+
+    options_from_args(args)  # bad options fail here, before anything is exported
+    commit = C.resolve(args.compare)
+    pkgs = C.export_revision(commit)
+    argv = C.bench_argv(sys.argv[sys.argv.index("bench") + 1 :] if "bench" in sys.argv else [])
+    os.environ.setdefault("SWARMSLAM_DATA", str(data_root(required=False)))
+    old_label, new_label = commit[:10], "this revision"
+    old = C.run_bench(pkgs, argv, f"{args.compare} ({old_label})")
+    new = C.run_bench(None, argv, new_label)
+    path = Path(args.json or "bench-compare.json")
+    path.write_text(json.dumps({"old": old, "new": new, "old_revision": commit}, indent=1, sort_keys=True))
+    print(f"\n=== {args.compare} ({old_label}) against {new_label}, one invocation ===")
+    print(C.compare_table(old, new, old_label, "new"))
+    print(f"\nJSON: {path}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.compare:
+        return run_compare(args)
     opts = options_from_args(args)
     with warnings_to_stderr("bench"):
         report = B.run_bench(opts)
