@@ -123,7 +123,10 @@ class EvaluatorNode:
                 self.truth[msg["step"]] = pose
         elif topic.startswith("smoother_"):
             if self.smoother is None:
-                raise InputError(f"{topic} before the world, or from a smoother this evaluator was not started for")
+                raise InputError(
+                    f"{topic} before the world, or from a smoother this evaluator does not score: start the evaluator "
+                    "with --smoother (swarmslam run --smoother does)"
+                )
             self.smoother.add(topic, msg)
         elif topic == "pose":
             self.poses[msg["step"]] = msg

@@ -299,6 +299,16 @@ class Smoother:
         return out
 
     # -- the end ------------------------------------------------------------------------------
+    def batch_optimizer(self) -> gtsam.LevenbergMarquardtOptimizer:
+        """Levenberg-Marquardt over the whole graph from iSAM2's current estimate: multifrontal QR,
+        at most BATCH_MAX_ITERATIONS, a fixed elimination order (``finish``)."""
+        keys = [pose_key(k) for k in range(self.scans + 1)] + [landmark_key(i) for i in self.landmarks]
+        params = gtsam.LevenbergMarquardtParams()
+        params.setOrdering(gtsam.Ordering(keys))
+        params.setMaxIterations(BATCH_MAX_ITERATIONS)
+        params.setLinearSolverType("MULTIFRONTAL_QR")
+        return gtsam.LevenbergMarquardtOptimizer(self.graph, self.isam.calculateEstimate(), params)
+
     def finish(self) -> Final:
         """The smoothed path (one pose per scan) and map: iSAM2's final estimate, or batch LM from it.
 
@@ -309,12 +319,7 @@ class Smoother:
         est = self.isam.calculateEstimate()
         iterations = 0
         if self.final_kind == BATCH:
-            keys = [pose_key(k) for k in range(self.scans + 1)] + [landmark_key(i) for i in self.landmarks]
-            params = gtsam.LevenbergMarquardtParams()
-            params.setOrdering(gtsam.Ordering(keys))
-            params.setMaxIterations(BATCH_MAX_ITERATIONS)
-            params.setLinearSolverType("MULTIFRONTAL_QR")
-            opt = gtsam.LevenbergMarquardtOptimizer(self.graph, est, params)
+            opt = self.batch_optimizer()
             est = opt.optimize()
             iterations = int(opt.iterations())
         path = np.empty((self.scans, 3))
