@@ -115,13 +115,13 @@ def test_killed_monitor_changes_no_output_byte(tmp_path):
 
 
 def test_monitor_frozen_past_the_lease_changes_no_output_byte(tmp_path):
-    """SIGSTOP the monitor past the lease while the run goes on at --rate max, with socket buffers
+    """SIGSTOP the monitor past the lease while the run goes on (paced), with socket buffers
     too small to hold the freeze's data: a monitor on the lossless keys would hold the simulator back
     at once and be declared dead at the lease. On the DROP copies the simulator is never held, the
     run neither waits for the monitor nor stops, and every output byte stands."""
     out = tmp_path / "stopmon"
-    loops = 16  # long enough to outlast the freeze on an idle machine too (8 laps did not)
-    p = start(out, loops, *SMALL_BUFFERS, "--save-rrd", str(tmp_path / "view.rrd"))
+    loops = 2  # paced at 4x real time: 87 s of driving take 22 s, past the freeze on any machine
+    p = start(out, loops, *SMALL_BUFFERS, "--rate", "4", "--save-rrd", str(tmp_path / "view.rrd"))
     mon = find_service(p.pid, "monitor", timeout=90)
     sim = mid_run(p, out)
     os.kill(mon.pid, signal.SIGSTOP)
