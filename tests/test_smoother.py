@@ -16,6 +16,8 @@ from swarmslam.common.cli.options import filter_config
 from swarmslam.common.config import RunConfig, Scenario, load_scenario
 from swarmslam.common.models import MotionModel, observe, wrap
 from swarmslam.common.recording import read_recording
+from swarmslam.common.studies import experiment as E
+from swarmslam.common.studies.report import build_report
 from swarmslam.common.tools.offline import run_offline
 from swarmslam.common.tools.replay import diff_recordings, record_offline_run, reprocess
 from swarmslam.services.smoother.step import BATCH, ISAM2, Odometry, Smoother
@@ -139,6 +141,26 @@ def test_isam2_online_beats_fastslam1_on_the_small_world(small_world):
     assert s["rmse_position_m"] == s["smoother"]["online_rmse_position_m"]
     assert s["rmse_position_m"] < fs1 and s["rmse_position_m"] < fs1_summary["rmse_position_m"]
     assert 0.8 < s["smoother"]["chi2_per_dof"] < 1.2
+
+
+def test_the_report_gives_the_smoother_a_row_and_the_filters_ratios(tmp_path):
+    specs = E.make_specs(["bailey"], ["fastslam1", "isam2", "batch"], [5, 10], runs=2)
+    assert sorted((s.variant, s.particles) for s in specs if s.seed == 1) == [
+        ("batch", 0),
+        ("fastslam1", 5),
+        ("fastslam1", 10),
+        ("isam2", 0),
+    ]  # the smoother runs once per seed, whatever the particle counts
+    specs = [s for s in specs if s.particles != 10]
+    E.run_experiment(specs, tmp_path, world="small", loops=1, workers=0, progress=False)
+    section = build_report(tmp_path).path.read_text().split("## Against the factor-graph smoother")[1]
+    section = section.split("\n## ")[0]
+    rows = {(r["variant"], r["particles"], r["seed"]): r["rmse_position_m"] for r in E.load_rows(tmp_path)}
+    online = [rows[("isam2", 0, s)] for s in (1, 2)]
+    assert f"| `bailey` | iSAM2 online | 2 | {float(np.median(online)):.2f} [" in section
+    ratio = np.median([rows[("fastslam1", 5, s)] / rows[("isam2", 0, s)] for s in (1, 2)])
+    batch = np.median([rows[("fastslam1", 5, s)] / rows[("batch", 0, s)] for s in (1, 2)])
+    assert "| `bailey` | fastslam1 | 5 | " in section and f"| {ratio:.2f} (2) | {batch:.2f} (2) |" in section
 
 
 SHORT_WORLD = {

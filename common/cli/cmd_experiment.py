@@ -78,7 +78,9 @@ def register(sub: Any) -> None:
         "--variants",
         type=name_list,
         metavar="LIST",
-        help=f"comma-separated filter variants out of {', '.join(VARIANTS)}; default fastslam1,fastslam2,nf-pso",
+        help=f"comma-separated filter variants out of {', '.join(VARIANTS)}, and the smoother's isam2 and batch "
+        "(run once per scenario and seed, whatever --particles; the report compares every filter with them); "
+        "default fastslam1,fastslam2,nf-pso",
     )
     p.add_argument("--particles", type=int_list, metavar="LIST", help="comma-separated particle counts; default 5,20")
     p.add_argument(

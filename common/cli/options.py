@@ -10,17 +10,10 @@ import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
 
-from swarmslam.common.config import (
-    DEFAULT_KEYFRAME_EVERY,
-    VARIANTS,
-    FilterConfig,
-    RunConfig,
-    load_scenario,
-    make_filter_config,
-)
-from swarmslam.common.topology import SMOOTHER_VARIANTS, smoother_alone
+from swarmslam.common.config import DEFAULT_KEYFRAME_EVERY, VARIANTS, RunConfig, load_scenario
+from swarmslam.common.topology import SMOOTHER_VARIANTS
+from swarmslam.services.smoother.variants import filter_config
 
 
 def rate_type(text: str) -> float:
@@ -143,16 +136,6 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         metavar="ID",
         help="run id: names the run's Zenoh key space swarmslam/<ID>/ and its folder",
     )
-
-
-def filter_config(variant: str, **fields: Any) -> FilterConfig:
-    """``make_filter_config``, with the smoother variants (isam2, batch) too: they keep FastSLAM 1.0's
-    filter fields (the smoother reads the noise models and association settings) under their own name."""
-    if smoother_alone(variant):
-        fields.pop("sampler", None)
-        fields.pop("adapt_r", None)
-        return dataclasses.replace(make_filter_config("fastslam1", **fields), variant=variant)
-    return make_filter_config(variant, **fields)
 
 
 def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:

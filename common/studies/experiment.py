@@ -64,10 +64,12 @@ from typing import Any
 
 import numpy as np
 
-from swarmslam.common.config import VARIANTS, RunConfig, load_scenario, make_filter_config
+from swarmslam.common.config import VARIANTS, RunConfig, load_scenario
 from swarmslam.common.models import wrap
+from swarmslam.common.topology import SMOOTHER_VARIANTS, smoother_alone
 from swarmslam.common.world import SHIPPED, World, bailey_map, load_world
 from swarmslam.services.evaluator.step import aligned_errors
+from swarmslam.services.smoother.variants import filter_config
 
 DEFAULT_WORKERS: int | None = None  # the machine's CPUs
 DIVERGENCE_BOUND_M = 10.0
@@ -217,7 +219,7 @@ PRESETS: dict[str, Preset] = {
 
 def uses_weighting(variant: str) -> bool:
     """Whether the variant's sampler reads the weighting rule (only the PSO samplers do)."""
-    return VARIANTS[variant]["sampler"] == "pso"
+    return VARIANTS.get(variant, {}).get("sampler") == "pso"
 
 
 def method_label(variant: str, weighting: str) -> str:
@@ -236,13 +238,15 @@ def make_specs(
     """The product of the lists over seeds seed0 .. seed0 + runs - 1, seed-major, without repeats.
 
     Seed-major order completes whole paired sets first, so an interrupted experiment can already
-    be compared. A weighting is applied only to variants that use it; the others run once.
+    be compared. A weighting is applied only to variants that use it; the others run once. The
+    smoother variants (isam2, batch) do not depend on the particle count: they run once per
+    scenario and seed, with particles 0.
     """
     if runs < 1:
         raise ValueError("need at least one run per configuration")
-    unknown = [v for v in variants if v not in VARIANTS]
+    unknown = [v for v in variants if v not in VARIANTS and not smoother_alone(v)]
     if unknown:
-        raise ValueError(f"unknown variant(s) {', '.join(unknown)}: use {', '.join(VARIANTS)}")
+        raise ValueError(f"unknown variant(s) {', '.join(unknown)}: use {', '.join([*VARIANTS, *SMOOTHER_VARIANTS])}")
     bad = [w for w in weightings if w not in ("paper", "corrected")]
     if bad:
         raise ValueError(f"unknown weighting(s) {', '.join(bad)}: use paper or corrected")
@@ -255,7 +259,7 @@ def make_specs(
     for seed in range(seed0, seed0 + runs):
         for sc in scenarios:
             for v in variants:
-                for m in particles:
+                for m in (0,) if smoother_alone(v) else particles:
                     for w in weightings:
                         spec = RunSpec(sc, v, int(m), seed, w if uses_weighting(v) else "paper")
                         if spec not in seen:
@@ -352,7 +356,8 @@ def run_config(spec: RunSpec, world: str, loops: int | None = None, key: str = "
     sc = load_scenario(spec.scenario)
     if loops is not None:
         sc = dataclasses.replace(sc, loops=int(loops))
-    fc = make_filter_config(spec.variant, particles=spec.particles, weighting=spec.weighting)
+    fields = {} if smoother_alone(spec.variant) else {"particles": spec.particles, "weighting": spec.weighting}
+    fc = filter_config(spec.variant, **fields)
     return RunConfig(run_id=key, seed=spec.seed, world=world, scenario=sc, filter=fc)
 
 

@@ -48,6 +48,7 @@ from swarmslam.common.studies.experiment import (
     stack,
     wilcoxon_p,
 )
+from swarmslam.common.topology import SMOOTHER_VARIANTS, smoother_alone
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -236,7 +237,14 @@ class ExperimentData:
         methods = {(r["method"], r["variant"]) for r in self.rows}
         self.methods = [m for m, _ in sorted(methods, key=lambda mv: (variant_rank.get(mv[1], 99), mv[0]))]
         self.variant_of = {r["method"]: r["variant"] for r in self.rows}
-        self.particles = sorted({r["particles"] for r in self.rows})
+        # the smoother (isam2, batch) does not depend on the particle count: its runs (particles 0) are
+        # kept apart from the filters' and reported once per scenario (smoother_section)
+        self.smoother_methods = sorted(
+            (m for m in self.methods if smoother_alone(self.variant_of[m])),
+            key=lambda m: (SMOOTHER_VARIANTS.index(self.variant_of[m]), m),
+        )
+        self.methods = [m for m in self.methods if m not in self.smoother_methods]
+        self.particles = sorted({r["particles"] for r in self.rows if not smoother_alone(r["variant"])})
         self.worlds = sorted({r["world"] for r in self.rows})
         self._traces: dict[str, dict[str, np.ndarray] | None] = {}
 
@@ -1085,6 +1093,7 @@ def build_report(
     parts.append("## Verdicts\n\n")
     parts.append(_table(["claim", "verdict", "numbers"], [(c.title, c.verdict.md(), c.headline) for c in claims]))
     parts.append(f"\n**Verdict rule.** {VERDICT_RULE}\n\n")
+    parts.append(smoother_section(data))
     for c in claims:
         parts.append(f"## Claim {c.title}\n\nVerdict: {c.verdict.md()} ({c.verdict.reason}).\n\n{c.body}\n")
     parts.append(worlds_section(data, baseline, fig))
@@ -1369,6 +1378,50 @@ def _world_gain_figure(
         return f
 
     return fig._once(name, draw)
+
+
+SMOOTHER_LABELS = {"isam2": "iSAM2 online", "batch": "batch (smoothed)"}
+
+
+def smoother_section(data: ExperimentData) -> str:
+    """The factor-graph smoother, one row per scenario and smoother variant, and every filter's RMS
+    position error as a ratio to the smoother's, paired by seed; "" when the experiment has no smoother runs."""
+    if not data.smoother_methods:
+        return ""
+    rows = []
+    for sc in data.scenarios:
+        for sm in data.smoother_methods:
+            g = data.group(sc, sm, 0)
+            if g:
+                rmse = quartiles(r["rmse_position_m"] for r in g)
+                maps = quartiles(r["map_rmse_m"] for r in g)
+                label = SMOOTHER_LABELS.get(data.variant_of[sm], sm)
+                rows.append([f"`{sc}`", label, str(len(g)), _iqr(rmse), _f(maps[1])])
+    ratios = []
+    for sc in data.scenarios:
+        for meth in data.methods:
+            for m in data.particles:
+                if not data.group(sc, meth, m):
+                    continue
+                own = data.by_seed(sc, meth, m, "rmse_position_m")
+                row = [f"`{sc}`", meth, str(m), _f(quartiles(own.values())[1])]
+                for sm in data.smoother_methods:
+                    ref = data.by_seed(sc, sm, 0, "rmse_position_m")
+                    pairs = [(own[k], ref[k]) for k in own if k in ref and own[k] is not None and ref[k] is not None]
+                    r = [a / b for a, b in pairs if math.isfinite(a) and math.isfinite(b) and b > 0]
+                    row.append(f"{_f(float(np.median(r)))} ({len(r)})" if r else "–")
+                ratios.append(row)
+    labels = [SMOOTHER_LABELS.get(data.variant_of[sm], sm) for sm in data.smoother_methods]
+    return (
+        "## Against the factor-graph smoother\n\nWhat a SLAM user would pick instead "
+        "(docs/architecture.md, 'The smoother baseline'): iSAM2's online estimate, causal like a filter, and the "
+        "batch Levenberg-Marquardt fit of the whole run, both scored at the scan times; its result does not "
+        "depend on the particle count. RMS position error (m), median [IQR] over the seeds:\n\n"
+        + _table(["scenario", "smoother", "runs", "RMSE pos (m)", "map RMSE (m)"], rows)
+        + "Each filter's RMS position error (over every control step, its `rmse_position_m`) as a ratio to the "
+        "smoother's, median over the paired seeds (pairs in parentheses; above 1: the filter is worse):\n\n"
+        + _table(["scenario", "method", "M", "RMSE pos (m)", *(f"/ {lab}" for lab in labels)], ratios)
+    )
 
 
 def _overview(data: ExperimentData, groups: list[dict[str, Any]]) -> str:
