@@ -1297,7 +1297,7 @@ def worlds_section(data: ExperimentData, base: str, fig: Figures, metric: str = 
                     )  # fmt: skip
                 )
                 body = []
-                for w, ps in pairs.items():
+                for w, ps in sorted(pairs.items(), key=lambda kv: info[kv[0]]["name"]):
                     per = paired_stats({s: x for s, x, _ in ps}, {s: y for s, _, y in ps})
                     f = feats.get(w, {})
                     body.append(
