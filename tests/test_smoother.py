@@ -3,12 +3,17 @@ against FastSLAM 1.0, and the pipeline with ``run --smoother`` over Zenoh."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
+import os
+import signal
+import time
 
 import gtsam
 import numpy as np
+import psutil
 import pytest
 
 from swarmslam.common import codec, messages
@@ -23,6 +28,7 @@ from swarmslam.common.tools.replay import diff_recordings, record_offline_run, r
 from swarmslam.services.smoother.step import BATCH, ISAM2, Odometry, Smoother
 from tests.conftest import short_config
 from tests.test_pipeline import swarmslam
+from tests.waiting import wait_for_data, wait_until
 
 TINY = Scenario(sigma_v=1e-4, sigma_steer_deg=1e-4, sigma_r=1e-4, sigma_b_deg=1e-4)
 
@@ -188,3 +194,39 @@ def test_run_with_the_smoother_over_zenoh_matches_offline(tmp_path):
     offline = smoother_bytes(short_config(world, particles=5, seed=2), smoother=True)
     for t in (*messages.SMOOTHER_TOPICS, "summary"):
         assert [m.data for m in rec.by_topic(t)] == offline[t], t
+
+
+def smoother_process(parent: int, timeout: float = 60.0) -> psutil.Process:
+    """The ``swarmslam smoother`` process among the descendants of ``parent``, once it has started."""
+    found: list[psutil.Process] = []
+
+    def look() -> bool:
+        for c in psutil.Process(parent).children(recursive=True):
+            with contextlib.suppress(psutil.Error):
+                argv = c.cmdline()
+                if len(argv) > 3 and argv[2].startswith("swarmslam.") and argv[3] == "smoother":
+                    found.append(c)
+        return bool(found)
+
+    wait_until(look, timeout, "the smoother's process")
+    return found[0]
+
+
+@pytest.mark.zenoh
+def test_a_killed_smoother_stops_the_run_and_is_named(tmp_path):
+    out = tmp_path / "run"
+    p = swarmslam("run", "--rate", "4", "--particles", "5", "--smoother", "--out", str(out), "--quiet", "--run", "kst")
+    try:
+        smoother = smoother_process(p.pid)
+        wait_for_data(out, 150_000)  # mid-run, whatever the start-up took on a loaded machine
+        os.kill(smoother.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        text, _ = p.communicate(timeout=30)
+        stopped = time.monotonic() - t_kill
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode != 0
+    assert "smoother died" in text, text
+    assert stopped < 2.0, f"took {stopped:.2f} s to stop"
+    assert read_recording(out / "run.mcap").topics().get("smoother_pose", 0) > 5

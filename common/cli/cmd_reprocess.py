@@ -98,6 +98,6 @@ def print_summary(s: dict[str, Any]) -> None:
     """The headline figures of a reprocessed run, one per line."""
     print(
         f"swarmslam reprocess {s.get('source_recording')}: {s.get('variant', '?')} with "
-        f"{s.get('particles', '?')} particles, seed {s.get('seed', '?')}"
+        f"{s.get('particles', '?') or 'no'} particles, seed {s.get('seed', '?')}"
     )
     print_table(s, [row for row in TABLE if not row[0].startswith("messages_")])
