@@ -101,6 +101,8 @@ TARGETS: tuple[tuple[str, str, str, str, float, str], ...] = (
     ),
     ("pipeline_wall", "pipeline, 100 particles, wall", "pipeline/fastslam1/100", "wall_s", 5.0, "s"),
     ("pipeline_p99", "pipeline, p99 per-scan latency", "pipeline/fastslam1/100", "service_p99_ms", 5.0, "ms"),
+    ("pipeline_startup", "pipeline, start-up to the first scan", "pipeline/fastslam1/100", "startup_s", 1.5, "s"),
+    ("pipeline_shutdown", "pipeline, last map to the return", "pipeline/fastslam1/100", "shutdown_s", 0.5, "s"),
     ("map_scaling", "per-scan time, 10,000 vs 35 landmarks", "map_scaling", "ratio", 2.0, "x"),
 )
 
@@ -699,13 +701,18 @@ def bench_pipeline(
 
     with contextlib.ExitStack() as stack:
         folder = Path(out) if out else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="swarmslam-bench-")))
+        t_call = time.perf_counter_ns()
         res = run_pipeline(cfg, folder, rate=rate, timeout=timeout, progress=progress, attach=attach)
+        t_return = time.perf_counter_ns()
         wall = float(res.summary["wall_s"])
         summary = res.summary
         recording = res.recording
         recorded = len(read_recording(recording, warn=False).messages) if recording and recording.exists() else 0
     probe, memory = probes["latency"], probes["memory"]
     lat = probe.stats()
+    scans, maps = probe.times("scan"), probe.times("map")
+    lat["startup_s"] = (min(scans.values()) - t_call) / 1e9 if scans else None
+    lat["shutdown_s"] = (t_return - max(maps.values())) / 1e9 if maps else None
     case.wall_s = wall
     case.scans = int(summary.get("scans") or lat["maps_seen"])
     case.driving_s = float(summary.get("sim_time_s") or 0.0)
@@ -914,7 +921,8 @@ def format_report(report: dict[str, Any]) -> str:
             f"{pipe['case']} (rate {pipe['rate']}): per-scan latency p50 {_fmt(pipe['service_p50_ms'])} ms, "
             f"p99 {_fmt(pipe['service_p99_ms'])} ms; scan->map with queueing p50 {_fmt(pipe['latency_p50_ms'])} ms, "
             f"p99 {_fmt(pipe['latency_p99_ms'])} ms; map interval p50 {_fmt(pipe['map_interval_p50_ms'])} ms, "
-            f"p99 {_fmt(pipe['map_interval_p99_ms'])} ms",
+            f"p99 {_fmt(pipe['map_interval_p99_ms'])} ms; start-up to the first scan {_fmt(pipe.get('startup_s'))} s, "
+            f"last map to the return {_fmt(pipe.get('shutdown_s'))} s",
             f"  {_fmt(pipe['messages_per_s'], '.0f')} messages/s ({pipe['messages_recorded']} recorded); "
             f"lost {pipe['messages_lost']}, rejected {pipe['messages_rejected']}",
         ]

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from swarmslam.common.association import NEW, REJECTED, new_label
 
@@ -120,6 +119,8 @@ def match_map(est: np.ndarray, truth: dict[int, np.ndarray], gate: float = MATCH
     if len(est) and len(tru):
         d = np.sqrt(((est[:, None, :] - tru[None, :, :]) ** 2).sum(axis=2))
         cost = np.where(d <= gate, d * d, 1e12)
+        from scipy.optimize import linear_sum_assignment  # only ml runs need it: not at start-up
+
         r, c = linear_sum_assignment(cost)
         ok = d[r, c] <= gate
         matched = d[r, c][ok]

@@ -67,7 +67,6 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
 from swarmslam.common import fmath as fm
 from swarmslam.common.config import FilterConfig
@@ -115,6 +114,8 @@ class SwarmResult:
 @lru_cache(maxsize=256)
 def fitness_threshold(quantile: float, k: int) -> float:
     """The χ²₂ₖ quantile below which a swarm stops (module docstring: why 2K and a quantile)."""
+    from scipy.stats import chi2  # here, not at import: scipy.stats costs a service 0.6 s to start
+
     return float(chi2.ppf(quantile, 2 * k))
 
 
