@@ -76,7 +76,6 @@ def dask_client(
         "distributed.scheduler.allowed-failures": int(allowed_failures),
         "distributed.scheduler.worker-saturation": 1.0,  # one run per worker: a death blames that run only
         "distributed.nanny.pre-spawn-environ": {**THREAD_ENV, "MALLOC_TRIM_THRESHOLD_": 65536},
-        "distributed.worker.daemon": False,
     }
     log = logging.getLogger("distributed")
     level = log.level
