@@ -40,9 +40,13 @@ class FakeBus:
     def declare_alive(self, name=None) -> None:
         pass
 
-    def watch_alive(self, on_change: Callable[[str, bool], None]) -> None:
-        for name in sorted(self.alive):
-            on_change(name, True)
+    def watch_alive(self, on_change: Callable[[str, bool], None], kind: str = "alive") -> None:
+        if kind == "alive":
+            for name in sorted(self.alive):
+                on_change(name, True)
+
+    def declare_starting(self) -> None:
+        pass
 
     def alive_services(self, timeout: float = 5.0) -> set[str]:
         return set(self.alive)

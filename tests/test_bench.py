@@ -142,7 +142,7 @@ def test_pipeline_case(tmp_path: Path) -> None:
     assert c["messages_recorded"] > c["scans"] and c["messages_per_s"] > 0
     assert c["latency_p99_ms"] >= c["latency_p50_ms"] > 0 and c["service_p99_ms"] > 0
     assert 0 < c["stream_s"] < c["wall_s"]
-    assert 0 < c["startup_s"] and 0 < c["shutdown_s"]
+    assert c["startup_s"] > 0 and c["shutdown_s"] > 0
     assert c["startup_s"] + c["stream_s"] + c["shutdown_s"] >= c["wall_s"]  # the call encloses the run
     assert {"sim", "pose_filter", "mapper", "evaluator", "recorder"} <= set(c["service_peak_rss_mb"])
     assert all(v > 0 for v in c["service_peak_rss_mb"].values())
