@@ -25,7 +25,8 @@ from swarmslam.common.studies import experiment as E
 from swarmslam.common.studies.report import build_report
 from swarmslam.common.tools.offline import run_offline
 from swarmslam.common.tools.replay import diff_recordings, record_offline_run, reprocess
-from swarmslam.services.smoother.step import BATCH, ISAM2, Odometry, Smoother
+from swarmslam.services.smoother.node import huber_of
+from swarmslam.services.smoother.step import BATCH, HUBER_K, ISAM2, Odometry, Smoother
 from tests.conftest import short_config
 from tests.test_pipeline import swarmslam
 from tests.waiting import wait_for_data, wait_until
@@ -56,6 +57,47 @@ def test_three_poses_and_one_landmark_with_tiny_noise_recover_the_truth(final):
     np.testing.assert_allclose(wrap(f.path[:, 2] - np.array(truth)[:, 2]), 0.0, atol=1e-6)
     np.testing.assert_allclose(f.means[0], landmark, atol=1e-6)
     assert f.chi2 < 1e-6 and f.dof == 3 + 3 * 3 + 2 * 3 - 3 * 4 - 2
+
+
+def straight_run_with_one_outlier(huber: float | None, outlier: float) -> tuple[float, float]:
+    """12 scans along a straight line past 4 landmarks (σr 0.1 m, σb 1°, seed 5), one range of scan 6 made
+    ``outlier`` m long: the batch fit's RMS position error over the scans and its largest landmark error."""
+    sc = Scenario(sigma_v=0.05, sigma_steer_deg=1.0, sigma_r=0.1, sigma_b_deg=1.0)
+    rng = np.random.default_rng(5)
+    motion = MotionModel("unicycle")
+    lms = np.array([[5.0, 4.0], [10.0, -3.0], [15.0, 5.0], [20.0, -2.0]])
+    sm = Smoother(filter_config("batch"), sc, np.zeros(3), motion, final=BATCH, huber=huber)
+    pose = np.zeros((1, 3))
+    truth = []
+    for k in range(12):
+        for _ in range(10):
+            sm.predict(np.array([2.0, 0.0]), 0.1)
+            pose = motion.predict(pose, 2.0, 0.0, 0.1)
+        truth.append(pose[0].copy())
+        z = observe(pose[0], lms) + rng.standard_normal((4, 2)) * [0.1, math.radians(1.0)]
+        if k == 6:
+            z[1, 0] += outlier
+        sm.update(np.arange(4), z)
+    f = sm.finish()
+    d = f.path[:, :2] - np.array(truth)[:, :2]
+    return math.sqrt(float(np.mean(np.sum(d * d, axis=1)))), float(np.max(np.abs(f.means - lms)))
+
+
+def test_huber_factors_hold_the_fit_against_one_gross_outlier():
+    """Measured: without the outlier both fits are at 0.043 m (path) and 0.077 m (map); with a 5 m outlier
+    the Huber fit stays at 0.040 m and 0.073 m, the Gaussian one moves to 0.13 m and 0.28 m."""
+    clean_path, clean_map = straight_run_with_one_outlier(HUBER_K, 0.0)
+    assert clean_path < 0.05 and clean_map < 0.1
+    path, lm = straight_run_with_one_outlier(HUBER_K, 5.0)
+    assert path < 0.05 and lm < 0.1
+    gauss_path, gauss_lm = straight_run_with_one_outlier(None, 5.0)
+    assert gauss_path > 2 * path and gauss_lm > 2 * lm
+
+
+def test_the_range_bearing_factors_are_robust_only_for_sources_without_a_simulator():
+    """A world with ``r_true`` (the simulator's) gets Gaussian factors; an imported one (none) Huber's."""
+    assert huber_of({"r_true": np.eye(2)}) is None
+    assert huber_of({}) == HUBER_K
 
 
 def test_odometry_covariance_matches_monte_carlo():

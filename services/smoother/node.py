@@ -25,7 +25,13 @@ from swarmslam.common.messages import SMOOTHER_CHUNK
 from swarmslam.common.models import MOTION_MODELS, MotionModel
 from swarmslam.common.node import InputError, Output
 from swarmslam.common.topology import SMOOTHER_VARIANTS
-from swarmslam.services.smoother.step import BATCH, Smoother
+from swarmslam.services.smoother.step import BATCH, HUBER_K, Smoother
+
+
+def huber_of(world: dict[str, Any]) -> float | None:
+    """The Huber threshold of the range-bearing factors: ``HUBER_K`` for a source without a simulator
+    (no ``r_true`` in its world: real data, with outliers no noise model describes), else none."""
+    return HUBER_K if world.get("r_true") is None else None
 
 
 def final_of(cfg: RunConfig) -> str:
@@ -84,7 +90,7 @@ class SmootherNode:
             )
         motion = MotionModel(world["motion_model"], world["wheelbase"], world.get("encoder_offset") or 0.0)
         fc = self.cfg.filter
-        return Smoother(fc, self.cfg.scenario, world["start_pose"], motion, self.final, fc.association)
+        return Smoother(fc, self.cfg.scenario, world["start_pose"], motion, self.final, fc.association, huber_of(world))
 
     def _advance(self) -> list[Output]:
         out: list[Output] = []

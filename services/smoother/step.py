@@ -5,7 +5,8 @@ baseline"). One ``Pose2`` per scan (key ``x``: 0 the start pose, k + 1 scan k), 
 landmark (key ``l``). Between consecutive poses an odometry factor integrated from the recorded
 noisy controls with the pose filter's motion model (``kernels.predict_with_covariance``), its
 covariance propagated to first order from the filter's control noise; per observation a
-range-bearing factor with the filter's R. iSAM2 (QR factorisation) gives the online estimate of
+range-bearing factor with the filter's R, made robust (Huber, ``HUBER_K``) for sources without a
+simulator, whose outliers the noise model does not describe. iSAM2 (QR factorisation) gives the online estimate of
 each pose right after its own update; at the end the final iSAM2 estimate (``isam2``) or a batch
 Levenberg-Marquardt fit initialised from it (``batch``) gives the smoothed path and map.
 """
@@ -31,6 +32,9 @@ START_SIGMA = (1e-6, 1e-6, 1e-6)  # the prior on the start pose (m, m, rad): the
 # standing still under per-time noise) would otherwise give a singular factor
 ODOMETRY_FLOOR = 1e-10
 BATCH_MAX_ITERATIONS = 100
+# the Huber threshold of the robust range-bearing factors, in σ of the whitened residual: quadratic
+# within 1.345 σ, linear beyond; 95 % efficient when the residuals are Gaussian
+HUBER_K = 1.345
 
 NEW, REJECTED = -1, -2  # nearest-neighbour association: an observation that starts a landmark, or is dropped
 
@@ -122,7 +126,10 @@ class Final:
 
 
 class Smoother:
-    """Poses per scan and landmarks in one factor graph, updated by iSAM2 at every scan."""
+    """Poses per scan and landmarks in one factor graph, updated by iSAM2 at every scan.
+
+    ``huber``: the Huber threshold (σ) of the range-bearing factors, or None for Gaussian ones.
+    """
 
     def __init__(
         self,
@@ -132,6 +139,7 @@ class Smoother:
         motion: MotionModel,
         final: str = ISAM2,
         association: str = "known",
+        huber: float | None = None,
     ) -> None:
         if final not in FINALS:
             raise ValueError(f"unknown smoother final estimate {final!r}: use one of {', '.join(FINALS)}")
@@ -144,7 +152,10 @@ class Smoother:
         self.r = scenario.r_filter()
         # GTSAM's bearing-range measurement is (bearing, range): R reordered
         r_br = np.array([[self.r[1, 1], self.r[1, 0]], [self.r[0, 1], self.r[0, 0]]])
+        self.huber = huber
         self.r_noise = gtsam.noiseModel.Gaussian.Covariance(r_br)
+        if huber is not None:  # a Huber loss on the whitened residual; the odometry stays Gaussian
+            self.r_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber), self.r_noise)
         self.ml = association == "ml"
         self.max_range = scenario.max_range
         self.assoc_d2 = -2.0 * math.log1p(-fcfg.association_probability)  # χ²₂ gate
@@ -314,7 +325,8 @@ class Smoother:
 
         The batch fit eliminates in a fixed order, the poses in scan order and then the landmarks in
         order of first sighting; χ² is twice the graph's error at the estimate, over the measurement
-        dimensions less the variables' (the degrees of freedom).
+        dimensions less the variables' (the degrees of freedom). With Huber factors χ² is twice the
+        robust cost, which an outlier raises only linearly.
         """
         est = self.isam.calculateEstimate()
         iterations = 0
