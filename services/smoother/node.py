@@ -34,6 +34,22 @@ def huber_of(world: dict[str, Any]) -> float | None:
     return HUBER_K if world.get("r_true") is None else None
 
 
+def build_smoother(cfg: RunConfig, world: dict[str, Any], final: str, huber: float | None | str = "auto") -> Smoother:
+    """The smoother of a run over the source ``world`` describes; ``huber`` "auto" is ``huber_of(world)``."""
+    if world["motion_model"] not in MOTION_MODELS or world["wheelbase"] <= 0:
+        raise InputError(f"world names an unknown motion model {world['motion_model']!r} or a bad wheelbase")
+    off = world.get("sensor_offset")
+    if off is not None and np.any(off != 0.0):
+        raise RuntimeError(
+            "the smoother does not model a sensor mounted off the pose (world.sensor_offset): "
+            "run this source without --smoother and without --variant isam2/batch"
+        )
+    motion = MotionModel(world["motion_model"], world["wheelbase"], world.get("encoder_offset") or 0.0)
+    fc = cfg.filter
+    k = huber_of(world) if huber == "auto" else huber
+    return Smoother(fc, cfg.scenario, world["start_pose"], motion, final, fc.association, k)
+
+
 def final_of(cfg: RunConfig) -> str:
     """The final estimate a run's smoother gives: its variant's alone, batch beside a filter."""
     v = cfg.filter.variant
@@ -80,17 +96,7 @@ class SmootherNode:
         return self._advance()
 
     def _smoother(self, world: dict[str, Any]) -> Smoother:
-        if world["motion_model"] not in MOTION_MODELS or world["wheelbase"] <= 0:
-            raise InputError(f"world names an unknown motion model {world['motion_model']!r} or a bad wheelbase")
-        off = world.get("sensor_offset")
-        if off is not None and np.any(off != 0.0):
-            raise RuntimeError(
-                "the smoother does not model a sensor mounted off the pose (world.sensor_offset): "
-                "run this source without --smoother and without --variant isam2/batch"
-            )
-        motion = MotionModel(world["motion_model"], world["wheelbase"], world.get("encoder_offset") or 0.0)
-        fc = self.cfg.filter
-        return Smoother(fc, self.cfg.scenario, world["start_pose"], motion, self.final, fc.association, huber_of(world))
+        return build_smoother(self.cfg, world, self.final)
 
     def _advance(self) -> list[Output]:
         out: list[Output] = []
