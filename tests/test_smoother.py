@@ -19,7 +19,7 @@ import pytest
 from swarmslam.common import codec, messages
 from swarmslam.common.cli.options import filter_config
 from swarmslam.common.config import RunConfig, Scenario, load_scenario
-from swarmslam.common.models import MotionModel, observe, wrap
+from swarmslam.common.models import MotionModel, observe, sensor_poses, wrap
 from swarmslam.common.recording import read_recording
 from swarmslam.common.studies import experiment as E
 from swarmslam.common.studies.report import build_report
@@ -34,13 +34,16 @@ from tests.waiting import wait_for_data, wait_until
 TINY = Scenario(sigma_v=1e-4, sigma_steer_deg=1e-4, sigma_r=1e-4, sigma_b_deg=1e-4)
 
 
+@pytest.mark.parametrize("offset", [None, (3.78, 0.5)])
 @pytest.mark.parametrize("final", [ISAM2, BATCH])
-def test_three_poses_and_one_landmark_with_tiny_noise_recover_the_truth(final):
-    """Exact controls and measurements: the truth is a zero-residual solution, which the smoother must find."""
+def test_three_poses_and_one_landmark_with_tiny_noise_recover_the_truth(final, offset):
+    """Exact controls and measurements: the truth is a zero-residual solution, which the smoother must find;
+    also with the sensor mounted off the pose (Victoria Park's laser, 3.78 m ahead and 0.5 m left)."""
     motion = MotionModel("unicycle")
     start = np.array([1.0, -2.0, 0.3])
     landmark = np.array([6.0, 3.0])
-    sm = Smoother(filter_config("isam2"), TINY, start, motion, final=final)
+    mount = None if offset is None else np.array(offset)
+    sm = Smoother(filter_config("isam2"), TINY, start, motion, final=final, sensor_offset=mount)
     pose = start[None, :]
     truth = []
     for _ in range(3):
@@ -48,7 +51,7 @@ def test_three_poses_and_one_landmark_with_tiny_noise_recover_the_truth(final):
             sm.predict(np.array([1.0, 0.2]), 0.1)
             pose = motion.predict(pose, 1.0, 0.2, 0.1)
         truth.append(pose[0].copy())
-        z = observe(pose[0], landmark[None, :])
+        z = observe(sensor_poses(pose[0], mount), landmark[None, :])
         res = sm.update(np.array([7]), z)
         assert np.max(np.abs(res.pose[:2] - pose[0, :2])) < 1e-6 and abs(wrap(res.pose[2] - pose[0, 2])) < 1e-6
     f = sm.finish()
@@ -57,6 +60,23 @@ def test_three_poses_and_one_landmark_with_tiny_noise_recover_the_truth(final):
     np.testing.assert_allclose(wrap(f.path[:, 2] - np.array(truth)[:, 2]), 0.0, atol=1e-6)
     np.testing.assert_allclose(f.means[0], landmark, atol=1e-6)
     assert f.chi2 < 1e-6 and f.dof == 3 + 3 * 3 + 2 * 3 - 3 * 4 - 2
+
+
+def test_the_sensor_mount_leaves_the_vehicles_odometry_covariance_unchanged():
+    """Odometry only (no observations): the vehicle's online pose and marginal covariance must not depend
+    on where the sensor is mounted, since the graph on sensor poses is the same one moved by M."""
+    motion = MotionModel("bicycle", 2.83)
+    sc = load_scenario("bailey")
+    out = []
+    for mount in (None, np.array([3.78, 0.5])):
+        sm = Smoother(filter_config("isam2"), sc, np.array([1.0, 2.0, 0.4]), motion, sensor_offset=mount)
+        for _ in range(5):
+            for _ in range(8):
+                sm.predict(np.array([3.0, 0.1]), 0.025)
+            res = sm.update(np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
+        out.append(res)
+    np.testing.assert_allclose(out[1].pose, out[0].pose, atol=1e-9)
+    np.testing.assert_allclose(out[1].cov, out[0].cov, rtol=1e-5, atol=1e-12)
 
 
 def straight_run_with_one_outlier(huber: float | None, outlier: float) -> tuple[float, float]:

@@ -38,16 +38,10 @@ def build_smoother(cfg: RunConfig, world: dict[str, Any], final: str, huber: flo
     """The smoother of a run over the source ``world`` describes; ``huber`` "auto" is ``huber_of(world)``."""
     if world["motion_model"] not in MOTION_MODELS or world["wheelbase"] <= 0:
         raise InputError(f"world names an unknown motion model {world['motion_model']!r} or a bad wheelbase")
-    off = world.get("sensor_offset")
-    if off is not None and np.any(off != 0.0):
-        raise RuntimeError(
-            "the smoother does not model a sensor mounted off the pose (world.sensor_offset): "
-            "run this source without --smoother and without --variant isam2/batch"
-        )
     motion = MotionModel(world["motion_model"], world["wheelbase"], world.get("encoder_offset") or 0.0)
     fc = cfg.filter
     k = huber_of(world) if huber == "auto" else huber
-    return Smoother(fc, cfg.scenario, world["start_pose"], motion, final, fc.association, k)
+    return Smoother(fc, cfg.scenario, world["start_pose"], motion, final, fc.association, k, world.get("sensor_offset"))
 
 
 def final_of(cfg: RunConfig) -> str:

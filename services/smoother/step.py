@@ -9,6 +9,11 @@ range-bearing factor with the filter's R, made robust (Huber, ``HUBER_K``) for s
 simulator, whose outliers the noise model does not describe. iSAM2 (QR factorisation) gives the online estimate of
 each pose right after its own update; at the end the final iSAM2 estimate (``isam2``) or a batch
 Levenberg-Marquardt fit initialised from it (``batch``) gives the smoothed path and map.
+
+A sensor mounted off the pose (offset M, ahead and left, facing the heading) is modelled exactly by
+making the pose variables the sensor's, s = x M: the odometry becomes M⁻¹ Δ M with the covariance
+Ad(M⁻¹) Σ Ad(M⁻¹)ᵀ, the range-bearing factors are then direct, and the vehicle poses x = s M⁻¹
+(covariance Ad(M) Σs Ad(M)ᵀ) are what the smoother returns.
 """
 
 from __future__ import annotations
@@ -129,6 +134,7 @@ class Smoother:
     """Poses per scan and landmarks in one factor graph, updated by iSAM2 at every scan.
 
     ``huber``: the Huber threshold (σ) of the range-bearing factors, or None for Gaussian ones.
+    ``sensor_offset``: the sensor's mount (ahead, left; m) in the vehicle frame, or None at the pose.
     """
 
     def __init__(
@@ -140,6 +146,7 @@ class Smoother:
         final: str = ISAM2,
         association: str = "known",
         huber: float | None = None,
+        sensor_offset: np.ndarray | None = None,
     ) -> None:
         if final not in FINALS:
             raise ValueError(f"unknown smoother final estimate {final!r}: use one of {', '.join(FINALS)}")
@@ -170,18 +177,32 @@ class Smoother:
         self.next_label = 0
         self.scans = 0
         self.odo = Odometry(motion)
-        start = np.asarray(start_pose, dtype=np.float64)
-        prior = gtsam.PriorFactorPose2(
-            pose_key(0), gtsam.Pose2(*start.tolist()), gtsam.noiseModel.Diagonal.Sigmas(np.array(START_SIGMA))
-        )
+        # the sensor's mount M and the adjoints that move tangent vectors between vehicle and sensor
+        self.mount: gtsam.Pose2 | None = None
+        if sensor_offset is not None and np.any(np.asarray(sensor_offset) != 0.0):
+            a, b = (float(v) for v in sensor_offset)
+            self.mount = gtsam.Pose2(a, b, 0.0)
+            self.mount_inv = self.mount.inverse()
+            self.to_sensor = self.mount_inv.AdjointMap()
+            self.to_vehicle = self.mount.AdjointMap()
+        start = self._sensor(gtsam.Pose2(*np.asarray(start_pose, dtype=np.float64).tolist()))
+        prior = gtsam.PriorFactorPose2(pose_key(0), start, gtsam.noiseModel.Diagonal.Sigmas(np.array(START_SIGMA)))
         values = gtsam.Values()
-        values.insert(pose_key(0), gtsam.Pose2(*start.tolist()))
+        values.insert(pose_key(0), start)
         self._new = gtsam.NonlinearFactorGraph()  # factors not yet given to iSAM2
         self._add(prior, 3)
         self.isam.update(self._new, values)
         self._new = gtsam.NonlinearFactorGraph()
-        self.last = gtsam.Pose2(*start.tolist())  # the estimate of the latest pose
-        self.last_cov = np.zeros((3, 3))
+        self.last = start  # the estimate of the latest pose (the sensor's when mounted)
+        self.last_cov = np.zeros((3, 3))  # its marginal in world axes
+
+    def _sensor(self, pose: gtsam.Pose2) -> gtsam.Pose2:
+        """The sensor's pose on vehicle pose ``pose`` (the pose itself without a mount)."""
+        return pose if self.mount is None else pose.compose(self.mount)
+
+    def _vehicle(self, pose: gtsam.Pose2) -> gtsam.Pose2:
+        """The vehicle's pose under sensor pose ``pose`` (the pose itself without a mount)."""
+        return pose if self.mount is None else pose.compose(self.mount_inv)
 
     def _add(self, factor: gtsam.NonlinearFactor, dim: int) -> None:
         """A factor of ``dim`` measurement dimensions, for the next iSAM2 update and the whole graph."""
@@ -211,16 +232,16 @@ class Smoother:
         k = self.scans + 1
         xk = pose_key(k)
         rel = self.odo.relative()
-        self._add(
-            gtsam.BetweenFactorPose2(
-                pose_key(k - 1), xk, rel, gtsam.noiseModel.Gaussian.Covariance(self.odo.factor_covariance())
-            ),
-            3,
-        )
+        cov = self.odo.factor_covariance()
+        if self.mount is not None:  # between sensor poses: M⁻¹ Δ M, its error moved by Ad(M⁻¹)
+            rel = self.mount_inv.compose(rel).compose(self.mount)
+            cov = fm.matmul(fm.matmul(self.to_sensor, cov - ODOMETRY_FLOOR * np.eye(3)), self.to_sensor.T)
+            cov = 0.5 * (cov + cov.T) + ODOMETRY_FLOOR * np.eye(3)
+        self._add(gtsam.BetweenFactorPose2(pose_key(k - 1), xk, rel, gtsam.noiseModel.Gaussian.Covariance(cov)), 3)
         guess = self.last.compose(rel)
         values = gtsam.Values()
         values.insert(xk, guess)
-        pred_cov = self._predicted_cov(rel) if self.ml and len(z) else None
+        pred_cov = self._predicted_cov(rel, cov, guess.theta()) if self.ml and len(z) else None
         labels = self._associate(guess, pred_cov, z) if self.ml else np.asarray(ids, dtype=np.int64)
         gpose = np.array([guess.x(), guess.y(), guess.theta()])
         new = 0
@@ -244,19 +265,25 @@ class Smoother:
         factors = self._new.size()
         self._new = gtsam.NonlinearFactorGraph()
         self.last = self.isam.calculateEstimatePose2(xk)
-        self.last_cov = to_world(self.isam.marginalCovariance(xk), self.last.theta())
+        marginal = self.isam.marginalCovariance(xk)
+        self.last_cov = to_world(marginal, self.last.theta())
         self.scans = k
         self.odo = Odometry(self.motion)
-        pose = np.array([self.last.x(), self.last.y(), self.last.theta()])
-        return ScanUpdate(pose, 0.5 * (self.last_cov + self.last_cov.T), labels, new, factors)
+        vehicle, vcov = self.last, self.last_cov
+        if self.mount is not None:
+            vehicle = self._vehicle(self.last)
+            vcov = to_world(fm.matmul(fm.matmul(self.to_vehicle, marginal), self.to_vehicle.T), vehicle.theta())
+        pose = np.array([vehicle.x(), vehicle.y(), vehicle.theta()])
+        return ScanUpdate(pose, 0.5 * (vcov + vcov.T), labels, new, factors)
 
-    def _predicted_cov(self, rel: gtsam.Pose2) -> np.ndarray:
-        """The world-axis covariance of the new pose: the last pose's marginal moved by the odometry."""
+    def _predicted_cov(self, rel: gtsam.Pose2, factor_cov: np.ndarray, heading: float) -> np.ndarray:
+        """The world-axis covariance of the new (sensor) pose: the last pose's marginal moved by the
+        odometry ``rel`` with its factor covariance ``factor_cov``, the new pose at ``heading``."""
         th = self.last.theta()
         t = fm.matvec(_rot(th), np.array([rel.x(), rel.y()]))
         g = np.eye(3)
         g[0, 2], g[1, 2] = -t[1], t[0]
-        odo = to_world(self.odo.cov[0], th)
+        odo = to_world(self.odo.cov[0], th) if self.mount is None else to_world(factor_cov, heading)
         return fm.matmul(fm.matmul(g, self.last_cov), g.T) + odo
 
     def _associate(self, guess: gtsam.Pose2, pose_cov: np.ndarray | None, z: np.ndarray) -> np.ndarray:
@@ -336,7 +363,7 @@ class Smoother:
             iterations = int(opt.iterations())
         path = np.empty((self.scans, 3))
         for k in range(1, self.scans + 1):
-            p = est.atPose2(pose_key(k))
+            p = self._vehicle(est.atPose2(pose_key(k)))
             path[k - 1] = (p.x(), p.y(), p.theta())
         ids = np.array(self.landmarks, dtype=np.int64)
         means = np.array([est.atPoint2(landmark_key(i)) for i in self.landmarks], dtype=np.float64).reshape(-1, 2)
