@@ -211,6 +211,16 @@ def test_isam2_online_beats_fastslam1_on_the_small_world(small_world):
     assert 0.8 < s["smoother"]["chi2_per_dof"] < 1.2
 
 
+def test_a_simulated_sensor_mount_keeps_the_fit_consistent(small_world):
+    """The simulator's laser 3.78 m ahead and 0.5 m left (seed 1, batch): measured χ²/dof 1.06 and 0.373 m
+    online, 0.382 m smoothed, against 1.05, 0.384 m and 0.367 m with the sensor at the pose."""
+    cfg = short_config(small_world, seed=1)
+    scenario = dataclasses.replace(cfg.scenario, sensor_ahead=3.78, sensor_left=0.5)
+    s = run_offline(dataclasses.replace(cfg, scenario=scenario, filter=filter_config("batch")))["smoother"]
+    assert 0.8 < s["chi2_per_dof"] < 1.2
+    assert s["online_rmse_position_m"] < 0.45 and s["smoothed_rmse_position_m"] < 0.45
+
+
 def test_the_report_gives_the_smoother_a_row_and_the_filters_ratios(tmp_path):
     specs = E.make_specs(["bailey"], ["fastslam1", "isam2", "batch"], [5, 10], runs=2)
     assert sorted((s.variant, s.particles) for s in specs if s.seed == 1) == [
