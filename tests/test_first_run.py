@@ -31,9 +31,9 @@ def cli(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
     )
 
 
-def test_the_first_run_with_an_empty_cache_compiles_once_and_succeeds(tmp_path):
+def test_the_first_run_with_an_empty_cache_compiles_once_and_succeeds(tmp_path, monkeypatch):
     """With an empty NUMBA_CACHE_DIR the run compiles in one child first, saying so, then runs; the
-    second run finds the stamp and compiles nothing."""
+    stamp then says the configuration is compiled, so the next run compiles nothing."""
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
     args = ["run", "--world", "small", "--loops", "1", "--particles", "5"]
     p = cli(*args, "--out", str(tmp_path / "first"), env=env)
@@ -45,10 +45,9 @@ def test_the_first_run_with_an_empty_cache_compiles_once_and_succeeds(tmp_path):
     stamps = list((tmp_path / "cache").glob("swarmslam-compiled-*.json"))
     assert len(stamps) == 1, "the compile left its stamp in the cache"
     assert list((tmp_path / "cache").rglob("*kernels*.nbi")), "numba cached the kernels there"
-    p = cli(*args, "--out", str(tmp_path / "second"), env=env)
-    text, _ = p.communicate(timeout=300)
-    assert p.returncode == 0, text
-    assert "compiling" not in text, text
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    cfg = RunConfig.from_dict(json.loads((tmp_path / "first" / "config.json").read_text()))
+    assert compile_cache.is_compiled(cfg) and compile_cache.ensure_compiled(cfg) == 0.0
 
 
 def test_run_says_it_compiles(tmp_path, monkeypatch, capsys):

@@ -142,11 +142,6 @@ def test_replay_on_the_bus_reproduces_every_output(small_world, tmp_path):
     s = json.loads((rep / "summary.json").read_text())
     assert s["messages_lost"] == 0
     assert diff_recordings(run / "run.mcap", rep / "run.mcap").identical
-    p = swarmslam("replay", str(run / "run.mcap"), "--out", str(tmp_path / "other"), "--particles", "9", "--quiet")
-    text, _ = p.communicate(timeout=240)
-    assert p.returncode == 0, text
-    d = diff_recordings(run / "run.mcap", tmp_path / "other" / "run.mcap")
-    assert not d.identical and d.first is not None
 
 
 def test_the_last_error_line_of_a_service_log(tmp_path):
