@@ -114,6 +114,33 @@ def test_skips_and_plan() -> None:
     assert prev.as_dict()["status"] == "aborted"
 
 
+def test_the_smoother_runs_once_per_variant_whatever_the_particle_counts() -> None:
+    assert B.offline_plan(["fastslam1", "isam2", "batch"], [20, 5]) == [
+        ("fastslam1", 5),
+        ("fastslam1", 20),
+        ("isam2", 0),
+        ("batch", 0),
+    ]
+
+
+def test_the_smoothers_offline_cases_give_their_cost_per_scan(tmp_path: Path) -> None:
+    """The smoother alone on the small world, one loop: a case per variant, in the table and the JSON."""
+    path = tmp_path / "bench.json"
+    argv = ["bench", "--world", "small", "--loops", "1", "--variants", "isam2,batch", "--particles", "5"]
+    argv += ["--repeat", "1", "--skip-pipeline", "--skip-map-scaling", "--quiet", "--json", str(path)]
+    assert cli.main(argv) == 0
+    report = json.loads(path.read_text())
+    cases = {c["case"]: c for c in report["cases"]}
+    assert list(cases) == ["sim", "offline/isam2/0", "offline/batch/0"]
+    for v in ("isam2", "batch"):
+        c = cases[f"offline/{v}/0"]
+        check_consistent(c)
+        assert c["variant"] == v and c["particles"] == 0 and c["scans"] == cases["sim"]["scans"]
+        assert c["per_scan_ms"] > 0 and c["rmse_position_m"] > 0
+    text = B.format_report(report)
+    assert "offline/isam2/0" in text and "offline/batch/0" in text
+
+
 def test_latency_stats_from_arrivals() -> None:
     """Synthetic arrivals: scans every 1 ms all at once (queued), each map 2 ms after the previous."""
     from swarmslam.common import messages

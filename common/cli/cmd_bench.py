@@ -15,7 +15,6 @@ from typing import Any
 
 from swarmslam.common.cli.cmd_experiment import int_list, name_list
 from swarmslam.common.cli.options import warnings_to_stderr
-from swarmslam.common.config import VARIANTS
 from swarmslam.common.studies import bench as B
 
 
@@ -46,7 +45,8 @@ def register(sub: Any) -> None:
         "--variants",
         type=name_list,
         metavar="LIST",
-        help=f"comma-separated variants for the offline engine, out of {', '.join(VARIANTS)}; default all",
+        help=f"comma-separated variants for the offline engine, out of {', '.join(B.OFFLINE_VARIANTS)}; "
+        "default all; the smoother's isam2 and batch run once each, whatever --particles",
     )
     p.add_argument(
         "--particles",
@@ -142,7 +142,7 @@ def register(sub: Any) -> None:
 def options_from_args(args: argparse.Namespace) -> B.BenchOptions:
     """The benchmark's options: --quick's subset or the full set, with the explicit options on top."""
     if args.variants or args.particles or not args.quick:
-        plan = B.offline_plan(args.variants or list(VARIANTS), args.particles or list(B.DEFAULT_PARTICLES))
+        plan = B.offline_plan(args.variants or list(B.OFFLINE_VARIANTS), args.particles or list(B.DEFAULT_PARTICLES))
     else:
         plan = list(B.QUICK_OFFLINE)
     if args.skip_offline:

@@ -13,7 +13,11 @@ What is measured, and how:
   list ``repeat`` times, after one untimed warm-up run on the first tenth of the messages (which
   loads lazily imported modules and fills caches, so that a single repeat is not charged for
   them). ``wall_s`` is the best (minimum) of the repeats, ``wall_median_s`` the median; the peak
-  RSS is the worker's ``ru_maxrss`` and so includes the message list.
+  RSS is the worker's ``ru_maxrss`` and so includes the message list. The smoother's variants
+  (``isam2``, ``batch``: the factor-graph smoother alone, services/smoother/) are cases of their own,
+  once each with particles 0 (their cost does not depend on a particle count): their ms/scan is
+  the smoother's per-scan cost (its iSAM2 update per scan, and for ``batch`` the final fit spread
+  over the scans) with the evaluator's, as a filter case's includes it.
 - **Pipeline** (:func:`bench_pipeline`): the services as separate processes through the
   :class:`~swarmslam.common.runtime.launcher.Launcher`, exactly as ``swarmslam run --rate max`` starts
   them (recorder on). ``wall_s`` runs from starting the first service to the last one's exit,
@@ -64,11 +68,14 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common import bus
-from swarmslam.common.config import VARIANTS, RunConfig, load_scenario, make_filter_config
+from swarmslam.common.config import VARIANTS, RunConfig, load_scenario
 from swarmslam.common.studies.experiment import resolve_world, single_threaded_blas
+from swarmslam.common.topology import SMOOTHER_VARIANTS, smoother_alone
 from swarmslam.common.world import World
+from swarmslam.services.smoother.variants import filter_config
 
 DEFAULT_PARTICLES = (5, 20, 100, 1000, 10000)
+OFFLINE_VARIANTS = (*VARIANTS, *SMOOTHER_VARIANTS)  # the filters, then the smoother alone
 DEFAULT_LANDMARKS = (35, 1000, 10000)
 QUICK_OFFLINE = (("fastslam1", 100), ("nf-pso", 20))
 QUICK_LANDMARKS = (35, 1000)
@@ -149,7 +156,7 @@ def bench_config(
     sc = load_scenario(SCENARIO)
     if loops is not None:
         sc = dataclasses.replace(sc, loops=int(loops))
-    fc = make_filter_config(variant, particles=particles, association=association)
+    fc = filter_config(variant, particles=max(1, particles), association=association)
     return RunConfig(run_id=run_id, seed=SEED, world=world, scenario=sc, filter=fc)
 
 
@@ -361,13 +368,16 @@ def run_worker(
 
 
 def offline_plan(variants: Sequence[str], particles: Sequence[int]) -> list[tuple[str, int]]:
-    """Every (variant, particles) pair, by variant and then ascending particle count."""
-    unknown = [v for v in variants if v not in VARIANTS]
+    """Every (variant, particles) pair, by variant and then ascending particle count; a smoother
+    variant once, with particles 0 (it has none)."""
+    unknown = [v for v in variants if v not in OFFLINE_VARIANTS]
     if unknown:
-        raise ValueError(f"unknown variant(s) {', '.join(unknown)}: use {', '.join(VARIANTS)}")
+        raise ValueError(f"unknown variant(s) {', '.join(unknown)}: use {', '.join(OFFLINE_VARIANTS)}")
     if any(m < 1 for m in particles):
         raise ValueError("particle counts must be positive")
-    return [(v, int(m)) for v in dict.fromkeys(variants) for m in sorted(set(particles))]
+    return [
+        (v, int(m)) for v in dict.fromkeys(variants) for m in ([0] if smoother_alone(v) else sorted(set(particles)))
+    ]
 
 
 def bench_offline(
