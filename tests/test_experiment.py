@@ -217,3 +217,27 @@ def test_rigid_alignment_recovers_rotation_and_translation() -> None:
 def test_report_names_a_world_without_the_machines_path():
     assert R.world_label("/home/someone/data/bailey/example_webmap.mat") == "example_webmap.mat"
     assert R.world_label("small") == "small"
+
+
+def test_every_claims_table_has_the_smoothers_rows_and_ratios(tmp_path: Path) -> None:
+    """With isam2 and batch runs, each claim with runs gains the smoother's rows and each filter's RMS
+    position error as a ratio to the smoother's online and smoothed error, paired by seed."""
+    specs = E.make_specs(["bailey", "paper-lownoise"], ["fastslam1", "fastslam2", "isam2", "batch"], [5], runs=2)
+    E.run_experiment(specs, tmp_path, world="small", loops=1, workers=2, progress=False)
+    assert cli.main(["report", str(tmp_path), "--proposed", "fastslam2"]) == 0
+    text = (tmp_path / R.REPORT_NAME).read_text()
+    rows = {(r["scenario"], r["variant"], r["seed"]): r["rmse_position_m"] for r in E.load_rows(tmp_path)}
+    for claim, sc in (("(a)", "bailey"), ("(c)", "paper-lownoise"), ("(e)", "bailey")):
+        section = text.split(f"## Claim {claim}")[1].split("\n## ")[0]
+        assert f"Against the factor-graph smoother in `{sc}`" in section, claim
+        online = float(np.median([rows[(sc, "isam2", s)] for s in (1, 2)]))
+        assert f"| iSAM2 online | – | 2 | {online:.2f} [" in section, claim
+        assert "| batch (smoothed) | – | 2 | " in section, claim
+        for meth in ("fastslam1", "fastslam2"):
+            ratios = [
+                float(np.median([rows[(sc, meth, s)] / rows[(sc, sm, s)] for s in (1, 2)])) for sm in ("isam2", "batch")
+            ]
+            assert (
+                f"| {ratios[0]:.2f} (2) | {ratios[1]:.2f} (2) |"
+                in section.split(f"\n| {meth} | 5 | 2 |")[1].split("\n")[0]
+            ), (claim, meth)

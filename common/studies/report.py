@@ -667,6 +667,7 @@ def claim_a(data: ExperimentData, sc: str, prop: str | None, base: str, fig: Fig
         else "",
         "\nEvery method against the baseline in every scenario on RMS position error (for comparison; "
         "verdicts in parentheses are not part of this claim's):\n\n" + _others_table(data, base),
+        claim_smoother_table(data, sc, [(x, m) for x in (base, prop) for m in data.particles]),
         "\n" + _checks_md(checks),
         _img(fig.rmse_vs_particles(), "RMSE against particle count"),
     ]
@@ -760,6 +761,7 @@ def claim_b(data: ExperimentData, sc: str, prop: str | None, base: str, fig: Fig
         if rows
         else "",
         _table([*head, "verdict"], rows) if rows else "\nNeeds runs with two particle counts.\n",
+        claim_smoother_table(data, sc, [(r[0], m) for r in rows for m in (lo_m, hi_m)]),
         "\n" + _checks_md(checks),
         _img(fig.rmse_vs_particles(), "RMSE against particle count"),
     ]
@@ -827,8 +829,9 @@ def claim_c(data: ExperimentData, prop: str | None, base: str, fig: Figures) -> 
             ),
             f"\nPaired: {prop} against {base} on RMSE over {ps.n} seeds: median difference {_f(ps.median_diff)} m, "
             f"win rate {_f(ps.win_rate)}, Wilcoxon p = {_p(ps.wilcoxon_p)}; divergence, exact McNemar "
-            f"p = {_p(mc)}.\n\n",
-            _checks_md(checks),
+            f"p = {_p(mc)}.\n",
+            claim_smoother_table(data, sc, [(r[0], m) for r in rows]),
+            "\n" + _checks_md(checks),
             _img(fig.paths(sc, m), f"paths {sc}"),
             _img(fig.pose_error(sc, m), f"pose error {sc}"),
         ]
@@ -900,6 +903,7 @@ def claim_d(data: ExperimentData, prop: str | None, base: str, fig: Figures) -> 
         )
         if comp
         else "",
+        claim_smoother_table(data, sc, [(x, m) for m in data.particles for x in data.methods]),
         "\n" + _checks_md(checks),
         control,
         _img(fig.r_sigma(sc), f"R over time {sc}"),
@@ -1022,6 +1026,7 @@ def claim_e(
         )
         if rows
         else "No paired runs.\n",
+        claim_smoother_table(data, sc, [(x, m) for x in (base, prop) for m in data.particles]),
         "\n" + _checks_md(checks),
         _img(fig.anees(sc), f"ANEES {sc}"),
     ]
@@ -1383,6 +1388,52 @@ def _world_gain_figure(
 SMOOTHER_LABELS = {"isam2": "iSAM2 online", "batch": "batch (smoothed)"}
 
 
+def _smoother_ratios(data: ExperimentData, sc: str, meth: str, m: int) -> list[str]:
+    """Per smoother variant: the median over paired seeds of ``meth``'s RMS position error over the
+    smoother's (with the pair count), "–" without pairs."""
+    own = data.by_seed(sc, meth, m, "rmse_position_m")
+    cells = []
+    for sm in data.smoother_methods:
+        ref = data.by_seed(sc, sm, 0, "rmse_position_m")
+        pairs = [(own[k], ref[k]) for k in own if k in ref and own[k] is not None and ref[k] is not None]
+        r = [a / b for a, b in pairs if math.isfinite(a) and math.isfinite(b) and b > 0]
+        cells.append(f"{_f(float(np.median(r)))} ({len(r)})" if r else "–")
+    return cells
+
+
+def claim_smoother_table(data: ExperimentData, sc: str, entries: Iterable[tuple[str | None, int]]) -> str:
+    """A claim's methods in scenario ``sc`` beside the factor-graph smoother: the smoother's rows (iSAM2
+    online, batch) and each (method, M) of ``entries`` with its RMS position error as a ratio to each,
+    paired by seed; "" when the experiment has no smoother runs in ``sc``."""
+    smoothers = [sm for sm in data.smoother_methods if data.group(sc, sm, 0)]
+    if not smoothers:
+        return ""
+    labels = [SMOOTHER_LABELS.get(data.variant_of[sm], sm) for sm in data.smoother_methods]
+    rows = []
+    for sm in smoothers:
+        g = data.group(sc, sm, 0)
+        label = SMOOTHER_LABELS.get(data.variant_of[sm], sm)
+        nees = quartiles(r["nees_pose_mean"] for r in g if r.get("nees_pose_mean") is not None)
+        rows.append([label, "–", str(len(g)), _iqr(quartiles(r["rmse_position_m"] for r in g)), _f(nees[1], 1)])
+        rows[-1] += ["–"] * len(labels)
+    for meth, m in dict.fromkeys(entries):
+        g = data.group(sc, meth, m) if meth is not None else []
+        if not g:
+            continue
+        nees = quartiles(r["nees_pose_mean"] for r in g if r.get("nees_pose_mean") is not None)
+        rows.append(
+            [meth, str(m), str(len(g)), _iqr(quartiles(r["rmse_position_m"] for r in g)), _f(nees[1], 1)]
+            + _smoother_ratios(data, sc, meth, m)
+        )
+    head = ["method", "M", "runs", "RMSE pos (m) median [IQR]", "mean NEES median", *(f"/ {lab}" for lab in labels)]
+    return (
+        f"\nAgainst the factor-graph smoother in `{sc}` (not part of the verdict): its rows, then each filter's RMS "
+        "position error as a ratio to the smoother's online (iSAM2) and smoothed (batch) error, median over the "
+        "paired seeds (pairs in parentheses; above 1: the filter is worse). A filter's error is over every control "
+        "step, the smoother's at the scans; the smoother's NEES is its online estimate's.\n" + _table(head, rows)
+    )
+
+
 def smoother_section(data: ExperimentData) -> str:
     """The factor-graph smoother, one row per scenario and smoother variant, and every filter's RMS
     position error as a ratio to the smoother's, paired by seed; "" when the experiment has no smoother runs."""
@@ -1405,12 +1456,7 @@ def smoother_section(data: ExperimentData) -> str:
                     continue
                 own = data.by_seed(sc, meth, m, "rmse_position_m")
                 row = [f"`{sc}`", meth, str(m), _f(quartiles(own.values())[1])]
-                for sm in data.smoother_methods:
-                    ref = data.by_seed(sc, sm, 0, "rmse_position_m")
-                    pairs = [(own[k], ref[k]) for k in own if k in ref and own[k] is not None and ref[k] is not None]
-                    r = [a / b for a, b in pairs if math.isfinite(a) and math.isfinite(b) and b > 0]
-                    row.append(f"{_f(float(np.median(r)))} ({len(r)})" if r else "–")
-                ratios.append(row)
+                ratios.append(row + _smoother_ratios(data, sc, meth, m))
     labels = [SMOOTHER_LABELS.get(data.variant_of[sm], sm) for sm in data.smoother_methods]
     return (
         "## Against the factor-graph smoother\n\nWhat a SLAM user would pick instead "
