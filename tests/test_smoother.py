@@ -211,6 +211,19 @@ def test_isam2_online_beats_fastslam1_on_the_small_world(small_world):
     assert 0.8 < s["smoother"]["chi2_per_dof"] < 1.2
 
 
+def test_its_own_association_finds_the_known_one_without_clutter(small_world):
+    """--association ml on the small world (seed 2, no clutter): the 9 landmarks, and the known-association
+    figures to 1e-7 m (measured: 0.1828 m online, 0.2060 m smoothed; they differ only in the labels' order)."""
+    figures = []
+    for assoc in ("known", "ml"):
+        cfg = dataclasses.replace(short_config(small_world, seed=2), filter=filter_config("batch", association=assoc))
+        figures.append(run_offline(cfg)["smoother"])
+    known, ml = figures
+    assert ml["landmarks_mapped"] == known["landmarks_mapped"] == 9
+    for k in ("online_rmse_position_m", "smoothed_rmse_position_m", "map_rmse_m"):
+        assert abs(ml[k] - known[k]) < 1e-7, k
+
+
 def test_a_simulated_sensor_mount_keeps_the_fit_consistent(small_world):
     """The simulator's laser 3.78 m ahead and 0.5 m left (seed 1, batch): measured χ²/dof 1.06 and 0.373 m
     online, 0.382 m smoothed, against 1.05, 0.384 m and 0.367 m with the sensor at the pose."""

@@ -174,6 +174,8 @@ class Smoother:
         self.dims = 0  # measurement dimensions in ``graph``
         self.landmarks: list[int] = []  # in order of first sighting
         self.known: set[int] = set()
+        # ml association: each landmark's iSAM2 marginal as of its last observation (see _associate)
+        self.lm_cov: dict[int, np.ndarray] = {}
         self.next_label = 0
         self.scans = 0
         self.odo = Odometry(motion)
@@ -262,6 +264,9 @@ class Smoother:
             rng, brg = float(z[j, 0]), float(z[j, 1])
             self._add(gtsam.BearingRangeFactor2D(xk, key, gtsam.Rot2(brg), rng, self.r_noise), 2)
         self.isam.update(self._new, values)
+        if self.ml:
+            for lab in set(labels.tolist()) - {REJECTED}:
+                self.lm_cov[lab] = self.isam.marginalCovariance(landmark_key(lab))
         factors = self._new.size()
         self._new = gtsam.NonlinearFactorGraph()
         self.last = self.isam.calculateEstimatePose2(xk)
@@ -291,7 +296,9 @@ class Smoother:
 
         Candidates are the landmarks within the sensor's range plus 3 m of the predicted pose. The
         innovation covariance is Hv P Hvᵀ + Hl Pl Hlᵀ + R with the predicted pose's covariance and each
-        landmark's iSAM2 marginal (their correlation ignored). Pairs within the gate of
+        landmark's iSAM2 marginal as of its last observation (their correlation ignored): a marginal only
+        shrinks as factors are added, so the older one is conservative, and recovering every candidate's
+        at every scan dominated the cost (0.8 ms each, tens of candidates a scan on Victoria Park). Pairs within the gate of
         ``association_probability`` are taken greedily by ascending distance, each observation and
         landmark once; an observation left over is a new landmark beyond the gate of
         ``new_landmark_probability`` of every candidate, else rejected (the filters' rule).
@@ -314,7 +321,7 @@ class Smoother:
         zp, hv, hl = observe_jacobians(np.broadcast_to(pose, (len(cands), 3)), lm)
         d2 = np.empty((n, len(cands)))
         for c, lab in enumerate(cands):
-            pl = self.isam.marginalCovariance(landmark_key(lab))
+            pl = self.lm_cov[lab]
             s = fm.matmul(fm.matmul(hv[c], pose_cov), hv[c].T) + fm.matmul(fm.matmul(hl[c], pl), hl[c].T) + self.r
             si, _ = inv2(s)
             v = z - zp[c]
