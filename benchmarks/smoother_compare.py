@@ -50,6 +50,7 @@ from swarmslam.common.recording import read_recording
 from swarmslam.common.tools.offline import run_offline, sim_source
 from swarmslam.common.tools.replay import REPROCESS_TOPICS, load_recording, recorded_config, reprocess
 from swarmslam.common.world import bailey_map
+from swarmslam.services.evaluator.step import aligned_errors
 from swarmslam.services.smoother.node import build_smoother
 from swarmslam.services.smoother.step import BATCH, ISAM2, Smoother
 
@@ -131,7 +132,14 @@ def timed_pass(
     batch = sm.finish()
     known = [(m, lms[int(i)]) for i, m in zip(batch.ids, batch.means, strict=True) if int(i) in lms]
     map_rms = math.sqrt(float(np.mean([np.sum((m - t) ** 2) for m, t in known]))) if known else math.nan
+    est_map = {int(i): m for i, m in zip(batch.ids, batch.means, strict=True)}
+    fit = aligned_errors(est_map, lms, batch.path[scored], np.array([truth[steps[k]] for k in scored]))
     return {
+        # the batch fit after moving its frame onto the truth's by the rigid fit of the map (None without one)
+        "batch_aligned_m": fit and fit["aligned_rmse_position_m"],
+        "batch_aligned_map_m": fit and fit["aligned_map_rmse_m"],
+        "alignment_rotation_deg": fit and fit["alignment_rotation_deg"],
+        "alignment_shift_m": fit and fit["alignment_shift_m"],
         "timed_isam2_online_m": score(np.array(online)),
         "isam2_final_m": score(isam2_final.path),
         "timed_batch_m": score(batch.path),
@@ -171,6 +179,7 @@ def fs1_pass(rec: Any, cfg: RunConfig, seed: int) -> dict[str, Any]:
         "fs1_rmse_steps_m": s["rmse_position_m"],
         "fs1_rmse_scans_m": math.sqrt(float(np.mean(np.square(errs)))),
         "fs1_map_rmse_m": s["map_rmse_m"],
+        "fs1_aligned_m": s.get("aligned_rmse_position_m"),
     }
 
 
@@ -207,8 +216,9 @@ def run_recording(path: Path, args: argparse.Namespace) -> dict[str, Any]:
             raise RuntimeError(f"{path}: the evaluator's {a} {row[a]} differs from the step's {row[b]}")
     runs = [fs1_pass(rec, cfg, seed) for seed in args.seeds]
     row["fs1_runs"] = runs
-    for k in ("fs1_rmse_steps_m", "fs1_rmse_scans_m", "fs1_map_rmse_m"):
-        row[k] = statistics.median(r[k] for r in runs)
+    for k in ("fs1_rmse_steps_m", "fs1_rmse_scans_m", "fs1_map_rmse_m", "fs1_aligned_m"):
+        v = [r[k] for r in runs if r[k] is not None]
+        row[k] = statistics.median(v) if v else None
     return row
 
 
@@ -238,6 +248,10 @@ COLUMNS = [
     ("Gaussian factors: batch LM", "gaussian_timed_batch_m", ".2f"),
     ("map RMS, FastSLAM 1.0", "fs1_map_rmse_m", ".2f"),
     ("map RMS, batch LM", "batch_map_rmse_m", ".2f"),
+    ("FastSLAM 1.0 after the rigid fit of the map", "fs1_aligned_m", ".2f"),
+    ("batch LM after the rigid fit of the map", "batch_aligned_m", ".2f"),
+    ("map RMS, batch LM, after the fit", "batch_aligned_map_m", ".2f"),
+    ("the fit's rotation (deg)", "alignment_rotation_deg", ".1f"),
     ("χ²/dof, batch", "chi2_per_dof", ".3f"),
     ("iSAM2 update, median (ms)", "update_median_ms", ".2f"),
     ("iSAM2 update, 95th pct (ms)", "update_p95_ms", ".2f"),
@@ -249,7 +263,7 @@ def table(rows: list[dict[str, Any]]) -> str:
     """One line per figure: the median over seeds (or recordings) and the range."""
     lines = ["| figure | median | range |", "|---|---|---|"]
     for label, key, fmt in COLUMNS:
-        if key not in rows[0]:
+        if any(r.get(key) is None for r in rows):
             continue
         v = [r[key] for r in rows]
         lines.append(f"| {label} | {statistics.median(v):{fmt}} | {min(v):{fmt}} - {max(v):{fmt}} |")
