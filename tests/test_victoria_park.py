@@ -193,6 +193,9 @@ def test_synthetic_recording_validates_and_reprocesses(synthetic, tmp_path, caps
     assert summary["inputs_complete"] and summary["steps"] == 49 and summary["truth_heading"] is False
     # straight driving, no noise in the data: the filter stays within centimetres of the GPS line
     assert summary["rmse_position_m"] < 0.5
+    with_smoother = reprocess(rec, tmp_path / "sm", cfg, smoother=True, record=False)
+    sm = with_smoother["smoother"]
+    assert sm["online_rmse_position_m"] is not None and sm["online_rmse_heading_deg"] is None  # GPS: no heading
 
 
 def test_missing_file_and_variables_are_named(tmp_path):

@@ -239,11 +239,20 @@ class EvaluatorNode:
             out.append(("summary", {"summary": self.smoother_summary()}))
         return out
 
+    def _smoother_figures(self) -> dict[str, Any]:
+        """The smoother's scores; without a true heading (GPS) no heading figure means anything."""
+        assert self.smoother is not None
+        s = self.smoother.summary()
+        if not self.truth_heading:
+            for k in ("online_rmse_heading_deg", "smoothed_rmse_heading_deg", "online_nees_pose_mean"):
+                if k in s:
+                    s[k] = None
+        return s
+
     def smoother_summary(self) -> dict[str, Any]:
         """The summary of a smoother variant: the top-level figures are the smoother's at the scan
         times, online for isam2 and smoothed for batch; ``smoother`` holds all of them."""
-        assert self.smoother is not None
-        s = self.smoother.summary()
+        s = self._smoother_figures()
         smoothed = self.cfg.filter.variant == "batch"
         fc, sc = self.cfg.filter, self.cfg.scenario
         out: dict[str, Any] = {
@@ -373,7 +382,7 @@ class EvaluatorNode:
         if self.ml:
             out.update(self._ml_summary())
         if self.smoother is not None:
-            out["smoother"] = self.smoother.summary()
+            out["smoother"] = self._smoother_figures()
         if self.truth_flagged:
             out["steps_without_truth"] = self.steps_without_truth
             est = np.array([e for e, _ in self.path]).reshape(-1, 3)
