@@ -48,7 +48,7 @@ def test_specs_are_seed_major_and_unique() -> None:
     with pytest.raises(ValueError, match="unknown variant"):
         E.make_specs(["paper"], ["fastslam3"], [5], runs=1)
     suite = E.PRESETS["paper-suite"]
-    assert len(E.make_specs(suite.scenarios, suite.variants, suite.particles, runs=2)) == 4 * 3 * 2 * 2
+    assert len(E.make_specs(suite.scenarios, suite.variants, suite.particles, runs=2)) == 4 * (3 * 2 + 2) * 2
 
 
 def test_tiny_experiment_rows_and_traces(tiny: tuple[Path, E.ExperimentResult]) -> None:

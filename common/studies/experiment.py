@@ -199,9 +199,10 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     "paper-suite": Preset(
         "paper-suite",
-        "the paper's section 4: every scenario x FastSLAM 1.0, 2.0 and NF-PSO x 5 and 20 particles",
+        "the paper's section 4: every scenario x FastSLAM 1.0, 2.0 and NF-PSO x 5 and 20 particles, "
+        "and the factor-graph smoother (iSAM2 online, batch) once per scenario and seed",
         ("bailey", "paper", "paper-lownoise", "paper-wrong-r"),
-        ("fastslam1", "fastslam2", "nf-pso"),
+        ("fastslam1", "fastslam2", "nf-pso", "isam2", "batch"),
         (5, 20),
         50,
     ),
