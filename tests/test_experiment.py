@@ -223,7 +223,7 @@ def test_every_claims_table_has_the_smoothers_rows_and_ratios(tmp_path: Path) ->
     """With isam2 and batch runs, each claim with runs gains the smoother's rows and each filter's RMS
     position error as a ratio to the smoother's online and smoothed error, paired by seed."""
     specs = E.make_specs(["bailey", "paper-lownoise"], ["fastslam1", "fastslam2", "isam2", "batch"], [5], runs=2)
-    E.run_experiment(specs, tmp_path, world="small", loops=1, workers=2, progress=False)
+    E.run_experiment(specs, tmp_path, world="small", loops=1, workers=0, progress=False)
     assert cli.main(["report", str(tmp_path), "--proposed", "fastslam2"]) == 0
     text = (tmp_path / R.REPORT_NAME).read_text()
     rows = {(r["scenario"], r["variant"], r["seed"]): r["rmse_position_m"] for r in E.load_rows(tmp_path)}
