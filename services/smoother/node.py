@@ -145,10 +145,7 @@ class SmootherNode:
         steps = np.array([s for s, _ in self.scan_steps], dtype=np.int64)
         times = np.array([t for _, t in self.scan_steps], dtype=np.float64)
         out: list[Output] = []
-        n = len(f.path)
-        chunks = max(1, -(-n // SMOOTHER_CHUNK))
-        for c in range(chunks):
-            a, b = c * SMOOTHER_CHUNK, min(n, (c + 1) * SMOOTHER_CHUNK)
+        for c, chunks, a, b in _chunks(len(f.path)):
             out.append(
                 (
                     "smoother_path",
@@ -163,10 +160,7 @@ class SmootherNode:
                     },
                 )
             )
-        n = len(f.ids)
-        chunks = max(1, -(-n // SMOOTHER_CHUNK))
-        for c in range(chunks):
-            a, b = c * SMOOTHER_CHUNK, min(n, (c + 1) * SMOOTHER_CHUNK)
+        for c, chunks, a, b in _chunks(len(f.ids)):
             out.append(
                 (
                     "smoother_map",
@@ -181,3 +175,10 @@ class SmootherNode:
                 )
             )
         return out
+
+
+def _chunks(n: int) -> list[tuple[int, int, int, int]]:
+    """(index, count, first row, end row) of each chunk of ``n`` rows: at most SMOOTHER_CHUNK rows
+    a chunk, and one (empty) chunk when there are none, so a reader always sees the count."""
+    chunks = max(1, -(-n // SMOOTHER_CHUNK))
+    return [(c, chunks, c * SMOOTHER_CHUNK, min(n, (c + 1) * SMOOTHER_CHUNK)) for c in range(chunks)]
