@@ -75,13 +75,20 @@ def pipeline_pass(cfg: RunConfig) -> dict[str, Any]:
         "fs1_rmse_steps_m": s["rmse_position_m"],
         "fs1_rmse_scans_m": math.sqrt(float(np.mean(np.square(errs)))),
         "fs1_map_rmse_m": s["map_rmse_m"],
+        **smoother_figures(sm),
+        "pipeline_wall_s": time.perf_counter() - t0,
+    }
+
+
+def smoother_figures(sm: dict[str, Any]) -> dict[str, Any]:
+    """The columns every row takes from the evaluator's smoother summary."""
+    return {
         "isam2_online_m": sm["online_rmse_position_m"],
         "batch_m": sm["smoothed_rmse_position_m"],
         "batch_map_rmse_m": sm["map_rmse_m"],
         "chi2_per_dof": sm["chi2_per_dof"],
         "batch_iterations": sm["batch_iterations"],
         "scans": sm["scans_scored"],
-        "pipeline_wall_s": time.perf_counter() - t0,
     }
 
 
@@ -200,12 +207,7 @@ def run_recording(path: Path, args: argparse.Namespace) -> dict[str, Any]:
         )["smoother"]
     row: dict[str, Any] = {
         "recording": str(path),
-        "isam2_online_m": sm["online_rmse_position_m"],
-        "batch_m": sm["smoothed_rmse_position_m"],
-        "batch_map_rmse_m": sm["map_rmse_m"],
-        "chi2_per_dof": sm["chi2_per_dof"],
-        "batch_iterations": sm["batch_iterations"],
-        "scans": sm["scans_scored"],
+        **smoother_figures(sm),
         "smoother_wall_s": time.perf_counter() - t0,
         **timed_pass(cfg, recorded_messages(rec)),
     }

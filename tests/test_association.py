@@ -22,6 +22,10 @@ GATE = -2.0 * math.log1p(-0.999)  # 13.8
 NEW_D2 = -2.0 * math.log1p(-0.999999)  # 27.6
 
 
+EVIDENCE = {"t": 0.0, "hit": 1.0, "miss": 0.5, "max_range": 30.0, "fov_deg": 180.0, "view_margin": 1.0}
+"""The evidence settings of the maps' ``apply`` calls below (a sensor seeing 30 m over 180°)."""
+
+
 def measure(pose: np.ndarray, lm: np.ndarray) -> np.ndarray:
     """Noise-free range and bearing of landmarks (n, 2) from pose (3,)."""
     d = lm - pose[:2]
@@ -107,12 +111,7 @@ def new_maps(m: int = 2) -> AssociatedMaps:
         z,
         R,
         0,
-        t=0.0,
-        hit=1.0,
-        miss=0.5,
-        max_range=30.0,
-        fov_deg=180.0,
-        view_margin=1.0,
+        **EVIDENCE,
     )
     return maps
 
@@ -127,9 +126,7 @@ def test_the_mapper_applies_exactly_the_published_association():
     z = measure(np.zeros(3), np.array([[10.1, 0.0]]))
     # particle 0 associates with its first landmark, particle 1 calls the observation new
     assoc = np.array([[labels[0, 0]], [NEW]])
-    out = maps.apply(
-        prior, assoc, poses, z, R, 1, t=0.0, hit=1.0, miss=0.5, max_range=30.0, fov_deg=180.0, view_margin=1.0
-    )
+    out = maps.apply(prior, assoc, poses, z, R, 1, **EVIDENCE)
     assert out.rows.tolist() == [0] and out.associated.tolist() == [1, 0] and out.new.tolist() == [0, 1]
     moved = np.any(maps.means[:, :2] != before[:, :2], axis=-1)
     assert moved.tolist() == [[True, False], [False, False]]  # only the named pair was updated
@@ -142,12 +139,7 @@ def test_the_mapper_applies_exactly_the_published_association():
             z,
             R,
             2,
-            t=0.0,
-            hit=1.0,
-            miss=0.5,
-            max_range=30.0,
-            fov_deg=180.0,
-            view_margin=1.0,
+            **EVIDENCE,
         )
 
 
@@ -164,12 +156,7 @@ def test_negative_evidence_removes_a_landmark_that_is_in_view_and_never_seen_aga
             z,
             R,
             scan,
-            t=0.0,
-            hit=1.0,
-            miss=0.5,
-            max_range=30.0,
-            fov_deg=180.0,
-            view_margin=1.0,
+            **EVIDENCE,
         )
     assert out.removed.tolist() == [2] and maps.sizes().tolist() == [0]
     maps = new_maps(1)
@@ -182,12 +169,7 @@ def test_negative_evidence_removes_a_landmark_that_is_in_view_and_never_seen_aga
             z,
             R,
             scan,
-            t=0.0,
-            hit=1.0,
-            miss=0.5,
-            max_range=30.0,
-            fov_deg=180.0,
-            view_margin=1.0,
+            **EVIDENCE,
         )
     assert maps.sizes().tolist() == [2]
 
