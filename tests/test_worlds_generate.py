@@ -175,3 +175,54 @@ def test_the_report_gives_per_world_and_pooled_verdicts(tmp_path: Path) -> None:
     assert "## Many worlds" in text and "pso against fastslam1, M = 5, scenario bailey" in text
     assert "ellipses-s1-000" in text and "ellipses-s1-001" in text and "2 worlds (< 5)" in text
     assert (tmp_path / "figures" / "worlds_gain_bailey_pso_m5.png").exists()
+
+
+def test_claim_b_over_worlds_is_an_equivalence_with_the_world_as_unit() -> None:
+    from swarmslam.common.studies import grouped as G
+    from swarmslam.common.studies import report as R
+
+    spread = [-0.1, -0.05, 0.0, 0.05, 0.1]
+    # 20 worlds whose ratio RMSE(5) / RMSE(20) is about 1: the interval over worlds lies within ±25 %
+    even = G.grouped_comparison(
+        _pairs({f"w{i:02d}": [0.004 * (i - 10) + d for d in spread] for i in range(20)}), n_boot=500
+    )
+    assert R.grouped_equivalence_verdict(even).label == "confirmed"
+    # every world 1.6 times worse with 5 particles: outside the band
+    worse = G.grouped_comparison(
+        _pairs({f"w{i:02d}": [math.log(1.6) + 0.01 * i + d for d in spread] for i in range(8)})
+    )
+    assert R.grouped_equivalence_verdict(worse).label == "not confirmed" and worse.ci[0] > 1.25
+    # a ratio of about 1 but over 3 worlds only
+    few = G.grouped_comparison(_pairs({f"w{i}": spread for i in range(3)}))
+    assert R.grouped_equivalence_verdict(few).label == "inconclusive"
+
+
+class _Rows:
+    """The slice of ExperimentData that the report's particle-count section reads."""
+
+    def __init__(self, rows: list[dict]) -> None:
+        self.rows = rows
+        self.scenarios, self.methods, self.particles = ["bailey"], ["nf-pso"], [5, 20]
+
+    def group(self, sc: str, meth: str, m: int) -> list[dict]:
+        return [r for r in self.rows if (r["scenario"], r["method"], r["particles"]) == (sc, meth, m)]
+
+
+def test_the_report_tests_claim_b_per_world_pair() -> None:
+    from swarmslam.common.studies import report as R
+
+    rows = []
+    for w in range(6):
+        for seed in range(1, 6):
+            base = 1.0 + 0.3 * w + 0.01 * seed  # worlds differ in difficulty; 5 particles are 1.1 x worse
+            for m, f in ((5, 1.1), (20, 1.0)):
+                rows.append(
+                    {"scenario": "bailey", "method": "nf-pso", "particles": m, "world": f"w{w}", "seed": seed,
+                     "rmse_position_m": base * f, "loop_length_m": 100.0 + w}
+                )  # fmt: skip
+    text = R.particle_count_over_worlds(_Rows(rows))  # type: ignore[arg-type]
+    assert "### Particle count over worlds: claim (b)" in text
+    row = next(line for line in text.splitlines() if line.startswith("| nf-pso, scenario bailey"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "**confirmed**" and cells[2:5] == ["6", "30", "1.10"]
+    assert "0/6" in cells  # in no world are 5 particles better

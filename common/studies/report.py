@@ -1218,6 +1218,65 @@ def grouped_verdict(g: Any) -> Verdict:
     return Verdict("inconclusive", f"no significant difference over {g.worlds} worlds (p = {_p(g.across_p)})")
 
 
+def grouped_equivalence_verdict(g: Any) -> Verdict:
+    """Over worlds, does the metric hardly change (claim (b))? The equivalence rule of
+    :func:`equivalence_verdict` with the world as the unit: the hierarchical bootstrap interval of the
+    geometric mean of the world medians against ±25 %, the Wilcoxon test of the world medians."""
+    if g.worlds < MIN_PAIRS:
+        return Verdict("inconclusive", f"{g.worlds} worlds (< {MIN_PAIRS})")
+    lo, hi = g.ci
+    bound = EQUIVALENCE_RATIO
+    ci = f"{_f(lo)}-{_f(hi)}"
+    if 1 / bound <= lo and hi <= bound:
+        return Verdict("confirmed", f"the 95 % interval of the ratio over worlds, {ci}, is within ±25 %")
+    if lo > bound or hi < 1 / bound or (g.across_p < ALPHA and not 1 / bound <= g.gain <= bound):
+        return Verdict("not confirmed", f"ratio {_f(g.gain)} over worlds (95 % CI {ci}, p = {_p(g.across_p)})")
+    return Verdict("inconclusive", f"ratio {_f(g.gain)} over worlds, 95 % CI {ci} too wide to tell")
+
+
+def particle_count_over_worlds(data: ExperimentData, metric: str = "rmse_position_m") -> str:
+    """Claim (b) over worlds: per method, RMSE(fewest particles) / RMSE(most) paired by (world, seed)."""
+    from swarmslam.common.studies.grouped import feature_correlations, grouped_comparison, pair_by_world
+
+    if len(data.particles) < 2:
+        return ""
+    lo_m, hi_m = data.particles[0], data.particles[-1]
+    rows, corr_rows = [], []
+    for sc in data.scenarios:
+        for meth in data.methods:
+            a, b = data.group(sc, meth, lo_m), data.group(sc, meth, hi_m)
+            pairs = pair_by_world(a, b, metric) if a and b else {}
+            if not pairs:
+                continue
+            g = grouped_comparison(pairs)
+            v = grouped_equivalence_verdict(g)
+            rows.append(
+                [f"{meth}, scenario {sc}", v.md(), str(g.worlds), str(g.pairs), _f(g.gain),
+                 f"{_f(g.ci[0])}-{_f(g.ci[1])}", f"{g.worlds_won:g}/{g.worlds}", _p(g.across_p), _p(g.within_p)]
+            )  # fmt: skip
+            corr = feature_correlations(
+                g.world_median_ratio, _world_features(a + b), [k for k, _ in WORLD_FEATURE_LABELS]
+            )
+            corr_rows.append(
+                [f"{meth}, {sc}", *(f"{_f(corr[k][0])} (p = {_p(corr[k][1])})" for k, _ in WORLD_FEATURE_LABELS)]
+            )
+    if not rows:
+        return ""
+    head = ["method", "verdict", "worlds", "pairs", f"ratio M = {lo_m} / M = {hi_m}", "95 % CI (hier. bootstrap)",
+            f"worlds where M = {lo_m} is better", "across worlds: Wilcoxon p", "within worlds: stratified p"]  # fmt: skip
+    return (
+        f"### Particle count over worlds: claim (b)\n\nPer (world, seed) the ratio RMSE(M = {lo_m}) / RMSE(M = "
+        f"{hi_m}) of one method, per world the median over its seeds. The claim is that the proposed method's "
+        "accuracy hardly depends on the particle count: **confirmed** when the hierarchical bootstrap 95 % "
+        "interval of the geometric mean of the world medians lies within ±25 % (0.8-1.25), **not confirmed** "
+        "when it lies outside, or the Wilcoxon test of the world medians gives p < "
+        f"{ALPHA} with the ratio outside; **inconclusive** otherwise.\n\n"
+        + _table(head, rows)
+        + "\nWhich world features go with the ratio (Spearman's ρ over worlds, of the log ratio):\n\n"
+        + _table(["", *(label for _, label in WORLD_FEATURE_LABELS)], corr_rows)
+    )
+
+
 def _world_info(data: ExperimentData) -> dict[str, dict[str, Any]]:
     """Per world id: its name, and its shape and parameters where DIR/worlds/ holds its file."""
     import json
@@ -1342,6 +1401,7 @@ def worlds_section(data: ExperimentData, base: str, fig: Figures, metric: str = 
                     fig, f"worlds_gain_{sc}_{meth.replace('/', '-')}_m{m}.png", title, pairs, feats
                 )
                 parts.append(_img(path, f"paired gain against world features, {title}"))
+    parts.append(particle_count_over_worlds(data, metric))
     if summary_rows:
         head = ["comparison", "pooled verdict", "worlds won", "pairs won", "gain", "95 % CI", "across p", "within p",
                 "naive p"]  # fmt: skip
