@@ -226,3 +226,25 @@ def test_the_report_tests_claim_b_per_world_pair() -> None:
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[1] == "**confirmed**" and cells[2:5] == ["6", "30", "1.10"]
     assert "0/6" in cells  # in no world are 5 particles better
+
+
+def test_the_report_tests_claim_e_per_world_pair() -> None:
+    from swarmslam.common.studies import report as R
+
+    rows = []
+    for w in range(6):
+        for seed in range(1, 6):
+            # nf-pso's mean NEES is 3 x 10^0.2, FastSLAM 1.0's 3 x 10^(0.5 + ...): the distances' ratio is below 1
+            for meth, decades in (("nf-pso", 0.2), ("fastslam1", 0.5 + 0.01 * w + 0.002 * seed)):
+                rows.append(
+                    {"scenario": "bailey", "method": meth, "particles": 5, "world": f"w{w}", "seed": seed,
+                     "nees_pose_mean": 3.0 * 10**decades}
+                )  # fmt: skip
+    data = _Rows(rows)
+    data.particles = [5]
+    text = R.consistency_over_worlds(data, "nf-pso", "fastslam1")  # type: ignore[arg-type]
+    row = next(line for line in text.splitlines() if line.startswith("| bailey, M = 5"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1:4] == ["**confirmed**", "6/6", "30/30"]
+    assert float(cells[4]) < 0.41  # 0.2 / (0.5 + ...)
+    assert R.consistency_over_worlds(data, "fastslam1", "fastslam1") == ""

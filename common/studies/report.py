@@ -1101,7 +1101,7 @@ def build_report(
     parts.append(smoother_section(data))
     for c in claims:
         parts.append(f"## Claim {c.title}\n\nVerdict: {c.verdict.md()} ({c.verdict.reason}).\n\n{c.body}\n")
-    parts.append(worlds_section(data, baseline, fig))
+    parts.append(worlds_section(data, baseline, fig, prop=proposed))
     parts.append(_overview(data, groups))
     parts.append(_figures_by_scenario(data, fig))
     parts.append(_failures(data))
@@ -1277,6 +1277,35 @@ def particle_count_over_worlds(data: ExperimentData, metric: str = "rmse_positio
     )
 
 
+def consistency_over_worlds(data: ExperimentData, prop: str | None, base: str) -> str:
+    """Claim (e) over worlds: |log10(NEES / 3)| of ``prop`` against ``base``, paired by (world, seed)."""
+    from swarmslam.common.studies.grouped import grouped_comparison, pair_by_world
+
+    if prop is None or prop == base:
+        return ""
+    rows = []
+    for sc in data.scenarios:
+        for m in data.particles:
+            a, b = ([{**r, "consistency": _consistency(r)} for r in data.group(sc, meth, m)] for meth in (prop, base))
+            pairs = pair_by_world(a, b, "consistency") if a and b else {}
+            if not pairs:
+                continue
+            g = grouped_comparison(pairs)
+            rows.append(
+                [f"{sc}, M = {m}", grouped_verdict(g).md(), f"{g.worlds_won:g}/{g.worlds}", f"{g.pairs_won:g}/{g.pairs}",
+                 _f(g.gain), f"{_f(g.ci[0])}-{_f(g.ci[1])}", _p(g.across_p), _p(g.within_p)]
+            )  # fmt: skip
+    if not rows:
+        return ""
+    head = ["", "pooled verdict", "worlds won", "pairs won", "ratio of distances", "95 % CI (hier. bootstrap)",
+            "across worlds: Wilcoxon p", "within worlds: stratified p"]  # fmt: skip
+    return (
+        f"### Consistency over worlds: claim (e)\n\nPer (world, seed) the ratio of the two runs' distances of "
+        f"the mean pose NEES from 3, |log10(NEES / 3)|, {prop} over {base} (below 1: {prop} is the more "
+        "consistent), judged by the pooled rule above.\n\n" + _table(head, rows)
+    )
+
+
 def _world_info(data: ExperimentData) -> dict[str, dict[str, Any]]:
     """Per world id: its name, and its shape and parameters where DIR/worlds/ holds its file."""
     import json
@@ -1304,8 +1333,11 @@ def _world_features(rows: Iterable[dict[str, Any]]) -> dict[str, dict[str, float
     return out
 
 
-def worlds_section(data: ExperimentData, base: str, fig: Figures, metric: str = "rmse_position_m") -> str:
-    """Per-world and pooled verdicts of every method against ``base`` (empty for a single world)."""
+def worlds_section(
+    data: ExperimentData, base: str, fig: Figures, metric: str = "rmse_position_m", prop: str | None = None
+) -> str:
+    """Per-world and pooled verdicts of every method against ``base``, and claims (b) and (e) of ``prop``
+    over worlds (empty for a single world)."""
     from swarmslam.common.studies.grouped import feature_correlations, grouped_comparison, pair_by_world
 
     if len(data.worlds) < 2 or base not in data.methods:
@@ -1402,6 +1434,7 @@ def worlds_section(data: ExperimentData, base: str, fig: Figures, metric: str = 
                 )
                 parts.append(_img(path, f"paired gain against world features, {title}"))
     parts.append(particle_count_over_worlds(data, metric))
+    parts.append(consistency_over_worlds(data, prop, base))
     if summary_rows:
         head = ["comparison", "pooled verdict", "worlds won", "pairs won", "gain", "95 % CI", "across p", "within p",
                 "naive p"]  # fmt: skip
