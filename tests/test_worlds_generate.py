@@ -248,3 +248,27 @@ def test_the_report_tests_claim_e_per_world_pair() -> None:
     assert cells[1:4] == ["**confirmed**", "6/6", "30/30"]
     assert float(cells[4]) < 0.41  # 0.2 / (0.5 + ...)
     assert R.consistency_over_worlds(data, "fastslam1", "fastslam1") == ""
+
+
+def test_claims_c_and_d_are_told_world_by_world(tmp_path: Path) -> None:
+    from swarmslam.common.studies import report as R
+
+    rows = []
+    for w in range(3):
+        for seed in range(1, 5):
+            # paper-lownoise: FastSLAM 1.0 diverges in every seed of worlds 0 and 1, nf-pso in world 1 only
+            for meth, div in (("fastslam1", w < 2), ("nf-pso", w == 1)):
+                rows.append({"scenario": "paper-lownoise", "method": meth, "particles": 5, "world": f"w{w}",
+                             "world_name": f"world-{w}", "seed": seed, "diverged": div})  # fmt: skip
+            # paper-wrong-r: nf-pso's R ends 5 % off in worlds 0 and 2, 50 % off in world 1
+            err = 0.5 if w == 1 else 0.05
+            rows.append({"scenario": "paper-wrong-r", "method": "nf-pso", "particles": 5, "world": f"w{w}",
+                         "world_name": f"world-{w}", "seed": seed, "r_final_rel_err_range": -err,
+                         "r_final_rel_err_bearing": err})  # fmt: skip
+    data = _Rows(rows)
+    data.particles, data.out, data.bound = [5], tmp_path, 10.0
+    data.worlds = ["w0", "w1", "w2"]
+    text = R.claims_cd_per_world(data, "nf-pso", "fastslam1")  # type: ignore[arg-type]
+    assert "in 1 of 3 worlds" in text and "| world-0 | 4/4 | 0/4 | yes |" in text
+    assert "| world-1 | 4/4 | 4/4 | no |" in text and "| world-2 | 0/4 | 0/4 | no |" in text
+    assert "in 2 of 3 (world, particle count) cells" in text and "| world-1 | 5 | 4 | 0.50 | 0.50 | no |" in text

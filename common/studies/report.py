@@ -1306,6 +1306,59 @@ def consistency_over_worlds(data: ExperimentData, prop: str | None, base: str) -
     )
 
 
+def claims_cd_per_world(data: ExperimentData, prop: str | None, base: str) -> str:
+    """Claims (c) and (d) world by world: where FastSLAM diverges and the proposed method does not
+    (scenario paper-lownoise, 5 particles), and where the proposed method's R ends near the truth
+    (paper-wrong-r); the thresholds of the claims' own checks, applied per world."""
+    if prop is None:
+        return ""
+    info = _world_info(data)
+    parts = []
+    m = _pick_particles(data, 5, "paper-lownoise", [prop, base])
+    if m is not None:
+        rows, holds = [], 0
+        for w in data.worlds:
+            k = {}
+            for meth in (base, prop):
+                g = [r for r in data.group("paper-lownoise", meth, m) if r["world"] == w]
+                k[meth] = (sum(bool(r["diverged"]) for r in g), len(g))
+            (kb, nb), (kp, np_) = k[base], k[prop]
+            if not (nb and np_):
+                continue
+            ok = kb / nb >= DIVERGES_RATE and kp / np_ <= ROBUST_RATE
+            holds += ok
+            rows.append([info[w]["name"], f"{kb}/{nb}", f"{kp}/{np_}", "yes" if ok else "no"])
+        if rows:
+            parts.append(
+                f"### Claim (c) per world\n\nScenario `paper-lownoise`, M = {m}: runs whose final position error "
+                f"exceeds {_f(data.bound, 1)} m. The claim holds in a world when {base} diverges in at least "
+                f"{DIVERGES_RATE:.0%} of its runs and {prop} in at most {ROBUST_RATE:.0%}: in {holds} of "
+                f"{len(rows)} worlds.\n\n"
+                + _table(["world", f"{base} diverged", f"{prop} diverged", "claim holds"], rows)
+            )
+    rows, near = [], 0
+    for w in data.worlds:
+        for mm in data.particles:
+            g = [r for r in data.group("paper-wrong-r", prop, mm) if r["world"] == w]
+            er = [abs(r["r_final_rel_err_range"]) for r in g if r.get("r_final_rel_err_range") is not None]
+            eb = [abs(r["r_final_rel_err_bearing"]) for r in g if r.get("r_final_rel_err_bearing") is not None]
+            if not (er and eb):
+                continue
+            mr, mb = float(np.median(er)), float(np.median(eb))
+            ok = mr <= R_TOLERANCE and mb <= R_TOLERANCE
+            near += ok
+            rows.append([info[w]["name"], str(mm), str(len(g)), _f(mr), _f(mb), "yes" if ok else "no"])
+    if rows:
+        parts.append(
+            f"\n### Claim (d) per world: does R reach the truth?\n\nScenario `paper-wrong-r`, {prop}: the median "
+            f"over seeds of the final |σ̂ / σ - 1| of range and bearing. Within {R_TOLERANCE:.0%} for both in "
+            f"{near} of {len(rows)} (world, particle count) cells. Whether it then beats the static R is the "
+            f"comparison of {prop} against {base} in scenario `paper-wrong-r` above.\n\n"
+            + _table(["world", "M", "runs", "range error", "bearing error", f"within {R_TOLERANCE:.0%}"], rows)
+        )
+    return "\n".join(parts) + ("\n" if parts else "")
+
+
 def _world_info(data: ExperimentData) -> dict[str, dict[str, Any]]:
     """Per world id: its name, and its shape and parameters where DIR/worlds/ holds its file."""
     import json
@@ -1435,6 +1488,7 @@ def worlds_section(
                 parts.append(_img(path, f"paired gain against world features, {title}"))
     parts.append(particle_count_over_worlds(data, metric))
     parts.append(consistency_over_worlds(data, prop, base))
+    parts.append(claims_cd_per_world(data, prop, base))
     if summary_rows:
         head = ["comparison", "pooled verdict", "worlds won", "pairs won", "gain", "95 % CI", "across p", "within p",
                 "naive p"]  # fmt: skip
