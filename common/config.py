@@ -131,6 +131,10 @@ class FilterConfig:
     evidence_view_margin_m: float = 1.0  # a miss counts only this far inside the field's edges
     evidence_confirm: float = 2.0  # the final map holds the landmarks with at least this evidence
     prior_margin_m: float = 3.0  # the map prior holds landmarks within max range + this of each pose
+    # ... widened for a landmark out of sight for Δt by this many drift σ (association_drift · √Δt), at
+    # most prior_drift_max_m: at a loop closure the particles may be that far off the old landmarks
+    prior_drift_sigmas: float = 3.0
+    prior_drift_max_m: float = 15.0
 
 
 VARIANTS: dict[str, dict[str, Any]] = {

@@ -507,18 +507,33 @@ def scan_terms_associated(
 
 
 @njit(cache=True)
-def near_columns(means: np.ndarray, labels: np.ndarray, poses: np.ndarray, radius: float) -> np.ndarray:
-    """Per particle, the columns of its landmarks (``labels`` >= 0) within ``radius`` of its pose,
-    in column order, padded with -1 to the largest count: (M, K)."""
+def near_columns(
+    means: np.ndarray,
+    labels: np.ndarray,
+    poses: np.ndarray,
+    radius: float,
+    seen: np.ndarray,
+    t: float,
+    grow: float,
+    cap: float,
+) -> np.ndarray:
+    """Per particle, the columns of its landmarks (``labels`` >= 0) near its pose, in column order,
+    padded with -1 to the largest count: (M, K). Near: within ``radius`` plus, for a landmark last
+    seen at ``seen`` (M, C), ``grow`` · √(t - seen) metres, at most ``cap`` (how far the vehicle's
+    frame may have drifted from the landmark's since; ``grow`` 0: ``radius`` alone)."""
     m, c = labels.shape[0], labels.shape[1]
-    r2 = radius * radius
     counts = np.zeros(m, dtype=np.int64)
+    keep = np.zeros((m, c), dtype=np.bool_)
     for i in range(m):
         for s in range(c):
             if labels[i, s] >= 0:
+                reach = radius
+                if grow > 0.0:
+                    reach += min(grow * math.sqrt(max(t - seen[i, s], 0.0)), cap)
                 dx = means[i, s, 0] - poses[i, 0]
                 dy = means[i, s, 1] - poses[i, 1]
-                if dx * dx + dy * dy <= r2:
+                if dx * dx + dy * dy <= reach * reach:
+                    keep[i, s] = True
                     counts[i] += 1
     k = 0
     for i in range(m):
@@ -528,12 +543,9 @@ def near_columns(means: np.ndarray, labels: np.ndarray, poses: np.ndarray, radiu
     for i in range(m):
         q = 0
         for s in range(c):
-            if labels[i, s] >= 0:
-                dx = means[i, s, 0] - poses[i, 0]
-                dy = means[i, s, 1] - poses[i, 1]
-                if dx * dx + dy * dy <= r2:
-                    out[i, q] = s
-                    q += 1
+            if keep[i, s]:
+                out[i, q] = s
+                q += 1
     return out
 
 

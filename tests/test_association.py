@@ -116,6 +116,20 @@ def new_maps(m: int = 2) -> AssociatedMaps:
     return maps
 
 
+def test_the_prior_widens_for_landmarks_out_of_sight_for_long():
+    # two landmarks at (10, 0) and (10, 5), created at t = 0 (EVIDENCE); seen from (-30, 0) they lie
+    # 40 and 40.3 m off: outside max range + margin (33 m) for a landmark seen just now
+    maps = new_maps()
+    far = np.array([[-30.0, 0.0, 0.0], [-30.0, 0.0, 0.0]])
+    assert maps.prior(far, 33.0).labels.shape[1] == 0
+    assert maps.prior(far, 33.0, t=1.0, grow=0.9, cap=15.0).labels.shape[1] == 0  # 33 + 0.9 m
+    # out of sight for 100 s with 0.9 m/√s: 33 + 9 = 42 m holds both, in column order
+    wide = maps.prior(far, 33.0, t=100.0, grow=0.9, cap=15.0)
+    assert (wide.labels >= 0).sum(axis=1).tolist() == [2, 2] and wide.cols.tolist() == [[0, 1], [0, 1]]
+    # the cap: 33 + min(0.9 · 10, 7.2) = 40.2 m holds the nearer one only
+    assert (maps.prior(far, 33.0, t=100.0, grow=0.9, cap=7.2).labels >= 0).sum(axis=1).tolist() == [1, 1]
+
+
 def test_the_mapper_applies_exactly_the_published_association():
     maps = new_maps()
     labels = new_label(0, np.arange(2)[:, None], np.arange(2)[None, :], 2)

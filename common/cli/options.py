@@ -190,6 +190,8 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
                 "evidence_view_margin_m",
                 "evidence_confirm",
                 "prior_margin_m",
+                "prior_drift_sigmas",
+                "prior_drift_max_m",
             )
         }
         variant = args.variant or fc.variant

@@ -67,9 +67,19 @@ class AssociatedMaps:
         """Landmarks per particle (M,)."""
         return np.sum(self.labels >= 0, axis=1)
 
-    def prior(self, poses: np.ndarray, radius: float) -> Prior:
-        """Each particle's landmarks within ``radius`` of its pose (M, 3), padded to the largest count."""
-        cols = K.near_columns(self.means, self.labels, np.ascontiguousarray(poses, dtype=np.float64), float(radius))
+    def prior(self, poses: np.ndarray, radius: float, t: float = 0.0, grow: float = 0.0, cap: float = 0.0) -> Prior:
+        """Each particle's landmarks near its pose (M, 3), padded to the largest count: within ``radius``,
+        widened for a landmark last seen Δt before ``t`` by ``grow`` · √Δt metres, at most ``cap``."""
+        cols = K.near_columns(
+            self.means,
+            self.labels,
+            np.ascontiguousarray(poses, dtype=np.float64),
+            float(radius),
+            self.seen,
+            float(t),
+            float(grow),
+            float(cap),
+        )
         rows = np.arange(self.particles)[:, None]
         safe = np.maximum(cols, 0)
         valid = cols >= 0

@@ -149,9 +149,18 @@ class MapperNode:
         return self.cfg.scenario.max_range + mount + self.cfg.filter.prior_margin_m
 
     def _ml_prior(self, scan: dict[str, Any]) -> dict[str, Any]:
-        """Every particle's landmarks near its pose after the last scan (max range plus a margin)."""
+        """Every particle's landmarks near its pose after the last scan: max range plus a margin, plus
+        the drift a landmark out of sight for Δt may have accumulated (``prior_drift_sigmas`` times
+        ``association_drift`` · √Δt, at most ``prior_drift_max_m``), so that a loop closure finds it."""
         assert self.amaps is not None and self.last_poses is not None
-        self.prior = self.amaps.prior(self.last_poses, self._prior_radius())
+        f = self.cfg.filter
+        self.prior = self.amaps.prior(
+            self.last_poses,
+            self._prior_radius(),
+            t=float(scan["t"]),
+            grow=f.prior_drift_sigmas * f.association_drift,
+            cap=f.prior_drift_max_m,
+        )
         return {
             "scan": self.k,
             "step": scan["step"],
