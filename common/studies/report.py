@@ -1306,6 +1306,14 @@ def consistency_over_worlds(data: ExperimentData, prop: str | None, base: str) -
     )
 
 
+def _by_world(rows: Iterable[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Runs grouped by their world, in the order given."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        out.setdefault(r["world"], []).append(r)
+    return out
+
+
 def claims_cd_per_world(data: ExperimentData, prop: str | None, base: str) -> str:
     """Claims (c) and (d) world by world: where FastSLAM diverges and the proposed method does not
     (scenario paper-lownoise, 5 particles), and where the proposed method's R ends near the truth
@@ -1317,11 +1325,12 @@ def claims_cd_per_world(data: ExperimentData, prop: str | None, base: str) -> st
     m = _pick_particles(data, 5, "paper-lownoise", [prop, base])
     if m is not None:
         rows, holds = [], 0
+        runs = {meth: _by_world(data.group("paper-lownoise", meth, m)) for meth in (base, prop)}
         for w in data.worlds:
-            k = {}
-            for meth in (base, prop):
-                g = [r for r in data.group("paper-lownoise", meth, m) if r["world"] == w]
-                k[meth] = (sum(bool(r["diverged"]) for r in g), len(g))
+            k = {
+                meth: (sum(bool(r["diverged"]) for r in g), len(g))
+                for meth, g in ((x, runs[x].get(w, [])) for x in runs)
+            }
             (kb, nb), (kp, np_) = k[base], k[prop]
             if not (nb and np_):
                 continue
@@ -1337,9 +1346,10 @@ def claims_cd_per_world(data: ExperimentData, prop: str | None, base: str) -> st
                 + _table(["world", f"{base} diverged", f"{prop} diverged", "claim holds"], rows)
             )
     rows, near = [], 0
+    wrong_r = {mm: _by_world(data.group("paper-wrong-r", prop, mm)) for mm in data.particles}
     for w in data.worlds:
         for mm in data.particles:
-            g = [r for r in data.group("paper-wrong-r", prop, mm) if r["world"] == w]
+            g = wrong_r[mm].get(w, [])
             er = [abs(r["r_final_rel_err_range"]) for r in g if r.get("r_final_rel_err_range") is not None]
             eb = [abs(r["r_final_rel_err_bearing"]) for r in g if r.get("r_final_rel_err_bearing") is not None]
             if not (er and eb):
@@ -1376,11 +1386,8 @@ def _world_info(data: ExperimentData) -> dict[str, dict[str, Any]]:
 
 def _world_features(rows: Iterable[dict[str, Any]]) -> dict[str, dict[str, float | None]]:
     """Per world: the median over its runs of each world feature (the simulator's: equal per seed)."""
-    by_world: dict[str, list[dict[str, Any]]] = {}
-    for r in rows:
-        by_world.setdefault(r["world"], []).append(r)
     out = {}
-    for w, rs in by_world.items():
+    for w, rs in _by_world(rows).items():
         vals = {k: [r[k] for r in rs if r.get(k) is not None] for k, _ in WORLD_FEATURE_LABELS}
         out[w] = {k: (float(np.median(v)) if v else None) for k, v in vals.items()}
     return out
