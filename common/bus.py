@@ -8,7 +8,10 @@ route probes (docs/architecture.md, "Delivery policy" and "Start handshake and f
   the link (the lease closes a frozen peer's link first). Each topic also has a best-effort copy
   on ``swarmslam/<run>/@live/<topic>``, published with CongestionControl.DROP and only while a
   subscriber matches it: congestion control is per publisher, so a frozen best-effort consumer
-  (the monitor) fills only the queues of these DROP publishers and can never stall the run.
+  (the monitor) fills only the queues of these DROP publishers and can never stall the run. A
+  best-effort bus announces a long lease (``LOSSY_LEASE_MS``): Zenoh closes an expired TCP link
+  with a 10 s SO_LINGER, and closing one full of unsent data blocks a Zenoh thread of the closing
+  peer until the frozen reader drains it, which held the run and starved other leases.
   ``@live`` is a verbatim chunk: the recorder's ``**`` never matches it.
 - Subscribers: callbacks only push (topic, bytes) into the service's :class:`Inbox`, bounded by
   bytes. A lossless inbox blocks its callback when full, which stops Zenoh reading that link and
@@ -56,6 +59,9 @@ LOSSY_INBOX_BYTES = 8 * 1024 * 1024
 LOSSY_INBOX_ITEMS = 2_000  # a viewer wants the newest messages: a backlog older than this is dropped
 BLOCKED_S = 0.01  # a put that takes longer than this was held back by a full queue
 PROBE_EVERY_S = 0.1
+LOSSY_LEASE_MS = 3_600_000
+"""The lease a best-effort consumer announces: its peers never expire a frozen viewer mid-run (the
+teardown of an expired link blocks a Zenoh thread of every peer for up to 10 s, see the class)."""
 
 
 def key(run_id: str, topic: str) -> str:
@@ -189,6 +195,8 @@ class Bus:
     ) -> None:
         self.run_id = run_id
         self.service = service
+        if lossy:
+            extra = {**(extra or {}), "transport/link/tx/lease": LOSSY_LEASE_MS}
         self.session = zenoh.open(make_config(connect, listen, mode, extra))
         if lossy:
             size = LOSSY_INBOX_BYTES if inbox_bytes is None else inbox_bytes

@@ -34,6 +34,7 @@ pytestmark = pytest.mark.zenoh
 SEED = 7
 PARTICLES = 10
 LEASE_S = 10.0  # Zenoh's default lease, which a freeze must outlast to be declared dead
+TEARDOWN_S = 10.0  # Zenoh closes an expired TCP link with a 10 s SO_LINGER, blocking one of its threads
 SMALL_BUFFERS = ["--zenoh", "transport/link/tcp/so_sndbuf=16384", "--zenoh", "transport/link/tcp/so_rcvbuf=16384"]
 
 
@@ -115,18 +116,21 @@ def test_killed_monitor_changes_no_output_byte(tmp_path):
 
 
 def test_monitor_frozen_past_the_lease_changes_no_output_byte(tmp_path):
-    """SIGSTOP the monitor past the lease while the run goes on (paced), with socket buffers
-    too small to hold the freeze's data: a monitor on the lossless keys would hold the simulator back
-    at once and be declared dead at the lease. On the DROP copies the simulator is never held, the
-    run neither waits for the monitor nor stops, and every output byte stands."""
+    """SIGSTOP the monitor for 20 s, past Zenoh's default lease and the 10 s its link's teardown
+    may block, while the run goes on (paced), with socket buffers too small to hold the freeze's
+    data: a monitor on the lossless keys would hold the simulator back at once and be declared dead
+    at the lease; one announcing the default lease is torn down at it, and the teardown held the
+    simulator (and in 4 of 5 trials failed the run). On the DROP copies, with the best-effort
+    lease, the simulator is never held, the run neither waits for the monitor nor stops, and every
+    output byte stands."""
     out = tmp_path / "stopmon"
-    loops = 2  # paced at 4x real time: 87 s of driving take 22 s, past the freeze on any machine
+    loops = 4  # paced at 4x real time: 175 s of driving take 44 s, past the freeze on any machine
     p = start(out, loops, *SMALL_BUFFERS, "--rate", "4", "--save-rrd", str(tmp_path / "view.rrd"))
     mon = find_service(p.pid, "monitor", timeout=90)
     sim = mid_run(p, out)
     os.kill(mon.pid, signal.SIGSTOP)
     try:
-        time.sleep(LEASE_S + 2)  # the fault itself: a freeze of a fixed length, past the lease
+        time.sleep(LEASE_S + TEARDOWN_S)  # the fault itself: a freeze of a fixed length, past the lease
         assert sim.is_running(), "the run ended before the lease expired: the test proves nothing"
     finally:
         os.kill(mon.pid, signal.SIGCONT)

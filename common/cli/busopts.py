@@ -32,7 +32,7 @@ def add_bus_options(p: argparse.ArgumentParser) -> None:
         type=int,
         metavar="MS",
         help="link lease: a peer that vanishes silently (a cut link) is declared gone after this long "
-        "(Zenoh's default 10000)",
+        "(Zenoh's default 10000; the monitor, a best-effort consumer, always announces an hour)",
     )
     g.add_argument(
         "--zenoh",
