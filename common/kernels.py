@@ -41,6 +41,67 @@ def wrap1(a: float) -> float:
     return r
 
 
+# --- sine and cosine together, in plain arithmetic -----------------------------------------------
+# The motion step and the circular mean take a sine and a cosine of each particle's heading every
+# control step: with the C library's sin and cos that was about a third of a 10,000-particle run.
+# Here the argument is reduced by pi/2 (Cody-Waite: pi/2 in three parts, the first two of 33
+# significant bits, so k * part is exact while |k| < 2**20) and both Taylor polynomials are
+# evaluated on [-pi/4, pi/4] (to r**17 and r**16: truncation below 1e-19). Only IEEE multiplies,
+# adds, floors and selects, in a fixed order and without fused multiply-adds, so the bits are the
+# same on every CPU and at every vector width; within 1 ulp of the C library's where headings live
+# (tests/test_kernels.py). ``sincos_many`` is a loop LLVM vectorises: about 3 ns a pair here
+# against 13 ns for the scalar polynomial and 20-30 ns for the C library's calls.
+_PIO2_1 = float.fromhex("0x1.921fb54400000p+0")
+_PIO2_2 = float.fromhex("0x1.0b4611a600000p-34")
+_PIO2_3 = float.fromhex("0x1.3198a2e037073p-69")
+_TWO_OVER_PI = 2.0 / math.pi
+_REDUCE_LIMIT = 1.0e6  # |x| beyond this (never a heading) goes to the C library
+_TINY = 2.0**-27  # below it sin x rounds to x and cos x to 1
+_S1, _S2, _S3, _S4, _S5, _S6, _S7, _S8 = (float((-1) ** k / math.factorial(2 * k + 1)) for k in range(1, 9))
+_C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8 = (float((-1) ** k / math.factorial(2 * k)) for k in range(1, 9))
+
+
+@njit(cache=True, inline="always")
+def _sincos_poly(x: float) -> tuple[float, float]:
+    """(sin x, cos x) for _TINY <= |x| < _REDUCE_LIMIT, without branches (selects only)."""
+    k = np.floor(x * _TWO_OVER_PI + 0.5)
+    r = ((x - k * _PIO2_1) - k * _PIO2_2) - k * _PIO2_3
+    z = r * r
+    s = r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * (_S6 + z * (_S7 + z * _S8)))))))
+    c = 1.0 + z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * (_C6 + z * (_C7 + z * _C8)))))))
+    q = k - 4.0 * np.floor(k * 0.25)  # the quadrant, 0 to 3
+    swap = (q == 1.0) | (q == 3.0)  # sin and cos trade places
+    sign_s = -1.0 if q >= 2.0 else 1.0
+    sign_c = -1.0 if (q == 1.0) | (q == 2.0) else 1.0
+    return sign_s * (c if swap else s), sign_c * (s if swap else c)
+
+
+@njit(cache=True, inline="always")
+def _outside(x: float) -> bool:
+    return not (-_REDUCE_LIMIT < x < _REDUCE_LIMIT) or (-_TINY < x < _TINY)
+
+
+@njit(cache=True, inline="always")
+def sincos(x: float) -> tuple[float, float]:
+    """(sin x, cos x), portable to the bit (the section above); NaN for infinite or NaN x."""
+    if _outside(x):
+        if -_TINY < x < _TINY:
+            return x, 1.0  # -0.0 keeps its sign
+        return math.sin(x), math.cos(x)
+    return _sincos_poly(x)
+
+
+@njit(cache=True)
+def sincos_many(xs: np.ndarray, s_out: np.ndarray, c_out: np.ndarray) -> None:
+    """``sincos`` of every element of the contiguous ``xs``, bit for bit, vectorised."""
+    n = xs.shape[0]
+    for i in range(n):  # no calls and no branches: LLVM vectorises it
+        s_out[i], c_out[i] = _sincos_poly(xs[i])
+    for i in range(n):  # the rare arguments the polynomial does not cover
+        if _outside(xs[i]):
+            s_out[i], c_out[i] = sincos(xs[i])
+
+
 @njit(cache=True)
 def predict_noisy(
     poses: np.ndarray,
@@ -55,15 +116,46 @@ def predict_noisy(
 ) -> np.ndarray:
     """Each particle moved by the control plus its own noise ``chol @ normal`` (Bailey's predict).
 
-    ``model`` 0 is the bicycle (speed, steer, ``wheelbase``), 1 the unicycle (speed, turn rate),
-    2 the Ackermann vehicle of the Victoria Park data (encoder speed, steer; ``_move``).
+    ``model`` 0 is the bicycle (speed a, steer b, ``wheelbase`` L): x += a dt cos(b + phi),
+    y += a dt sin(b + phi), phi += a dt sin(b) / L. 1 the unicycle (speed, turn rate). 2 the
+    Ackermann vehicle of the Victoria Park data, pose at the rear axle's centre: the encoder wheel
+    sits ``encoder_offset`` (H) left of that centre, so the centre moves at vc = a / (1 - tan(b) H /
+    L); then x += dt vc cos phi, y += dt vc sin phi, phi += dt vc tan(b) / L. The sines and cosines
+    are taken in vectorised passes (``sincos_many``) between the per-particle loops.
     """
     m = poses.shape[0]
-    out = np.empty((m, 3))
+    a = np.empty(m)
+    b = np.empty(m)
+    ang = np.empty(m)
     for i in range(m):
-        a = u0 + chol[0, 0] * normals[i, 0] + chol[0, 1] * normals[i, 1]
-        b = u1 + chol[1, 0] * normals[i, 0] + chol[1, 1] * normals[i, 1]
-        _move(poses, out, i, a, b, model, wheelbase, dt, encoder_offset)
+        a[i] = u0 + chol[0, 0] * normals[i, 0] + chol[0, 1] * normals[i, 1]
+        b[i] = u1 + chol[1, 0] * normals[i, 0] + chol[1, 1] * normals[i, 1]
+        ang[i] = b[i] + poses[i, 2] if model == 0 else poses[i, 2]
+    s = np.empty(m)
+    c = np.empty(m)
+    sincos_many(ang, s, c)
+    out = np.empty((m, 3))
+    if model == 0:
+        sb = np.empty(m)
+        sincos_many(b, sb, ang)  # ang is free again: it takes the unused cosines
+        for i in range(m):
+            vdt = a[i] * dt
+            out[i, 0] = poses[i, 0] + vdt * c[i]
+            out[i, 1] = poses[i, 1] + vdt * s[i]
+            out[i, 2] = wrap1(poses[i, 2] + vdt * sb[i] / wheelbase)
+    elif model == 2:
+        for i in range(m):
+            tb = math.tan(b[i])
+            vcdt = a[i] * dt / (1.0 - tb * encoder_offset / wheelbase)
+            out[i, 0] = poses[i, 0] + vcdt * c[i]
+            out[i, 1] = poses[i, 1] + vcdt * s[i]
+            out[i, 2] = wrap1(poses[i, 2] + vcdt * tb / wheelbase)
+    else:
+        for i in range(m):
+            vdt = a[i] * dt
+            out[i, 0] = poses[i, 0] + vdt * c[i]
+            out[i, 1] = poses[i, 1] + vdt * s[i]
+            out[i, 2] = wrap1(poses[i, 2] + b[i] * dt)
     return out
 
 
@@ -79,24 +171,26 @@ def _move(
     dt: float,
     encoder_offset: float = 0.0,
 ) -> None:
-    """Model 2 (Ackermann, pose at the rear axle's centre): the encoder wheel sits ``encoder_offset``
-    (H) left of that centre, so the centre moves at vc = a / (1 - tan(b) H / L); then
-    x += dt vc cos φ, y += dt vc sin φ, φ += dt vc tan(b) / L."""
+    """One particle of ``predict_noisy``'s motion (its docstring), with the scalar ``sincos``."""
     x, y, phi = poses[i, 0], poses[i, 1], poses[i, 2]
     vdt = a * dt
     if model == 0:
-        out[i, 0] = x + vdt * math.cos(b + phi)
-        out[i, 1] = y + vdt * math.sin(b + phi)
-        out[i, 2] = wrap1(phi + vdt * math.sin(b) / wheelbase)
+        s, c = sincos(b + phi)
+        sb, _ = sincos(b)
+        out[i, 0] = x + vdt * c
+        out[i, 1] = y + vdt * s
+        out[i, 2] = wrap1(phi + vdt * sb / wheelbase)
     elif model == 2:
         tb = math.tan(b)
         vcdt = vdt / (1.0 - tb * encoder_offset / wheelbase)
-        out[i, 0] = x + vcdt * math.cos(phi)
-        out[i, 1] = y + vcdt * math.sin(phi)
+        s, c = sincos(phi)
+        out[i, 0] = x + vcdt * c
+        out[i, 1] = y + vcdt * s
         out[i, 2] = wrap1(phi + vcdt * tb / wheelbase)
     else:
-        out[i, 0] = x + vdt * math.cos(phi)
-        out[i, 1] = y + vdt * math.sin(phi)
+        s, c = sincos(phi)
+        out[i, 0] = x + vdt * c
+        out[i, 1] = y + vdt * s
         out[i, 2] = wrap1(phi + b * dt)
 
 
@@ -108,6 +202,10 @@ def pose_moments(poses: np.ndarray, ws: np.ndarray) -> tuple[np.ndarray, np.ndar
     construction. The weights must sum to one.
     """
     m = poses.shape[0]
+    heading = poses[:, 2].copy()
+    sh = np.empty(m)
+    ch = np.empty(m)
+    sincos_many(heading, sh, ch)
     mean = np.zeros(3)
     s = 0.0
     c = 0.0
@@ -115,8 +213,8 @@ def pose_moments(poses: np.ndarray, ws: np.ndarray) -> tuple[np.ndarray, np.ndar
         w = ws[i]
         mean[0] += w * poses[i, 0]
         mean[1] += w * poses[i, 1]
-        s += w * math.sin(poses[i, 2])
-        c += w * math.cos(poses[i, 2])
+        s += w * sh[i]
+        c += w * ch[i]
     mean[2] = math.atan2(s, c)
     cov = np.zeros((3, 3))
     for i in range(m):

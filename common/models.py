@@ -214,7 +214,7 @@ def ackermann_predict(
     pose: np.ndarray, v: np.ndarray | float, g: np.ndarray | float, wheelbase: float, encoder_offset: float, dt: float
 ) -> np.ndarray:
     """Move rear-axle poses (..., 3) by encoder speed ``v`` and steer ``g``: the numpy reference of
-    ``kernels._move``'s model 2, which the filter runs."""
+    ``kernels.predict_noisy``'s model 2, which the filter runs."""
     x, y, phi = pose[..., 0], pose[..., 1], pose[..., 2]
     tg = np.tan(g)
     vcdt = v * dt / (1.0 - tg * encoder_offset / wheelbase)

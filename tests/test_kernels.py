@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
+from numba import njit
 
 from swarmslam.common import kernels as K
 from swarmslam.common.models import ackermann_predict, bicycle_predict, unicycle_predict, wrap, wrap_scalar
@@ -20,6 +23,53 @@ def test_wrap_kernel_and_scalar_equal_numpy_wrap_bit_for_bit():
     assert np.array_equal(np.array([K.wrap1(float(x)) for x in a]).view(np.int64), want)
     finite = np.isfinite(a)
     assert np.array_equal(np.array([wrap_scalar(float(x)) for x in a[finite]]).view(np.int64), want[finite])
+
+
+@njit(cache=False)
+def _sincos_all(xs: np.ndarray) -> np.ndarray:
+    out = np.empty((xs.shape[0], 2))
+    for i in range(xs.shape[0]):
+        out[i, 0], out[i, 1] = K.sincos(xs[i])
+    return out
+
+
+def _ulps(got: np.ndarray, want: np.ndarray) -> np.ndarray:
+    return np.abs(got - want) / np.spacing(np.abs(want))
+
+
+def test_sincos_is_within_one_ulp_of_the_c_library_where_headings_live():
+    """Headings and heading plus steer lie in (-4 pi, 4 pi): there within 1 ulp of the C library's
+    sin and cos (which are within 1 ulp of the exact values); up to the reduction limit within 2."""
+    rng = np.random.default_rng(7)
+    k = np.arange(-8, 9) * (np.pi / 2)
+    near = np.concatenate([np.nextafter(k, np.inf), k, np.nextafter(k, -np.inf)])
+    for bound, tol in ((4 * np.pi, 1.0), (1e6, 2.0)):
+        xs = np.concatenate([rng.uniform(-bound, bound, 400_000), near, rng.uniform(-1e-7, 1e-7, 1000)])
+        got = _sincos_all(xs)
+        want_s = np.array([math.sin(x) for x in xs])
+        want_c = np.array([math.cos(x) for x in xs])
+        assert _ulps(got[:, 0], want_s).max() <= tol and _ulps(got[:, 1], want_c).max() <= tol, bound
+
+
+def test_sincos_many_equals_sincos_bit_for_bit():
+    """The vectorised loop and the scalar function give the same bits, edges included."""
+    rng = np.random.default_rng(8)
+    xs = np.concatenate([rng.uniform(-20, 20, 10_001), [0.0, -0.0, 1e-300, np.inf, -np.inf, np.nan, 2e6, -1e-9]])
+    s, c = np.empty(len(xs)), np.empty(len(xs))
+    K.sincos_many(xs, s, c)
+    want = _sincos_all(xs)
+    assert np.array_equal(s.view(np.int64), want[:, 0].view(np.int64))
+    assert np.array_equal(c.view(np.int64), want[:, 1].view(np.int64))
+
+
+def test_sincos_edges():
+    """Signed zero kept, tiny arguments exact, NaN for infinities and NaN, the C library past the
+    reduction limit."""
+    xs = np.array([0.0, -0.0, 1e-300, -1e-300, 2.0**-28, np.inf, -np.inf, np.nan, 2e6, -3e7])
+    got = _sincos_all(xs)
+    assert np.array_equal(got[:5, 0].view(np.int64), xs[:5].view(np.int64)) and np.all(got[:5, 1] == 1.0)
+    assert np.all(np.isnan(got[5:8]))
+    assert [tuple(r) for r in got[8:]] == [(math.sin(x), math.cos(x)) for x in xs[8:]]
 
 
 @pytest.mark.parametrize("model", [0, 1, 2])

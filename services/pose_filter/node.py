@@ -105,7 +105,7 @@ class PoseFilterNode:
             if c["scan_follows"]:
                 self.pending = c
                 continue
-            out.append(self._pose(c, pose_estimate(pf.poses, pf.logw)))
+            out.append(self._pose(c, pf.estimate()))
         return out
 
     def _pose(self, c: dict[str, Any], est: dict[str, Any]) -> Output:

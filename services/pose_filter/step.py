@@ -68,6 +68,7 @@ class PoseFilter:
         self.sampler = get_sampler(fcfg.sampler)
         self.resampler = RESAMPLERS["systematic"]
         self.scans = 0
+        self._weight_terms: tuple[np.ndarray, np.ndarray, int, float] | None = None  # see estimate()
         self._interval_rng: np.random.Generator | None = None
         # the sensor's mount in the vehicle frame (None: at the pose): observations are taken from
         # the sensor's pose, so samplers work on sensor poses and the results map back exactly
@@ -237,15 +238,29 @@ class PoseFilter:
         return vehicle_poses(poses, self.sensor_offset), fm.matmul(fm.matmul(j, pv), np.swapaxes(j, -1, -2))
 
     # -- estimate -----------------------------------------------------------------------------
-    def estimate(self, poses: np.ndarray | None = None, logw: np.ndarray | None = None) -> dict[str, Any]:
-        """Weighted mean (circular mean for heading), covariance, best particle and Neff."""
-        poses = self.poses if poses is None else poses
-        logw = self.logw if logw is None else logw
-        return pose_estimate(poses, logw)
+    def estimate(self) -> dict[str, Any]:
+        """The current particles' weighted mean (circular for heading), covariance, best particle and
+        Neff. The log-weights change only at scans (every update assigns a new array), so their
+        exponentials, best index and Neff are kept for the control steps between: at 10,000
+        particles that exponential was 6 % of a run."""
+        terms = self._weight_terms
+        if terms is None or terms[0] is not self.logw:
+            terms = self._weight_terms = (self.logw, *weight_terms(self.logw))
+        return estimate_with(self.poses, *terms[1:])
+
+
+def weight_terms(logw: np.ndarray) -> tuple[np.ndarray, int, float]:
+    """Normalised log-weights' weights, the index of the best particle, and Neff."""
+    w = fm.exp(logw)
+    return w, int(np.argmax(logw)), float(1.0 / fm.dot(w, w))
+
+
+def estimate_with(poses: np.ndarray, w: np.ndarray, best: int, neff: float) -> dict[str, Any]:
+    """The estimate from the poses and their weight terms (``weight_terms``)."""
+    mean, cov = K.pose_moments(poses, w)
+    return {"mean": mean, "cov": cov, "best": poses[best].copy(), "neff": neff}
 
 
 def pose_estimate(poses: np.ndarray, logw: np.ndarray) -> dict[str, Any]:
     """Weighted particle mean and covariance (heading deviations wrapped about the circular mean)."""
-    w = fm.exp(logw)
-    mean, cov = K.pose_moments(poses, w)
-    return {"mean": mean, "cov": cov, "best": poses[int(np.argmax(logw))].copy(), "neff": float(1.0 / fm.dot(w, w))}
+    return estimate_with(poses, *weight_terms(logw))
