@@ -86,7 +86,10 @@ def _forbid(name: str):
 @pytest.fixture
 def dispatch_forbidden(monkeypatch):
     """NumPy's CPU-dispatched routines replaced by ones that raise (kernels loaded first: numba
-    resolves ``np.*`` when it compiles, so they must not be compiled under the patch)."""
+    resolves ``np.*`` when it compiles, so they must not be compiled under the patch; scipy.stats,
+    which the PSO imports on first use, computes constants with NumPy as it loads)."""
+    import scipy.stats  # noqa: F401
+
     kernels.warm_up()
     fmath.dot(np.ones(2), np.ones(2))
     fmath.cholesky3(np.eye(3))
