@@ -3,7 +3,9 @@
 A recording must replay to the same bytes on any x86-64-v3 CPU (docs/architecture.md,
 "Determinism"). One machine cannot be another CPU, but it can run the code paths another CPU
 would take where they are chosen at run time: OpenBLAS's kernel family (``OPENBLAS_CORETYPE``)
-and NumPy's SIMD dispatch (``NPY_DISABLE_CPU_FEATURES``). For each setting this reprocesses the
+and NumPy's SIMD dispatch (``NPY_DISABLE_CPU_FEATURES``), and it can compile the kernels for an
+older CPU than its own (``NUMBA_CPU_NAME``, with a cache folder of their own): narrower vectors and
+no FMA instructions. For each setting this reprocesses the
 committed reference recording with several variants and simulates its world again, and compares
 the bytes with those of the default setting (fastslam1 with the recording itself). These
 variables are set here only, per child process, never in tests or CI.
@@ -28,6 +30,10 @@ SETTINGS = {
     "openblas Prescott": {"OPENBLAS_CORETYPE": "Prescott"},
     "numpy without X86_V3": {"NPY_DISABLE_CPU_FEATURES": "X86_V3"},
     "Prescott + numpy baseline": {"OPENBLAS_CORETYPE": "Prescott", "NPY_DISABLE_CPU_FEATURES": "X86_V3"},
+    # numba takes the host's features unless told: name the CPU and give a feature to keep
+    "numba code for x86-64 (SSE2)": {"NUMBA_CPU_NAME": "x86-64", "NUMBA_CPU_FEATURES": "+sse2"},
+    "numba code for x86-64-v2": {"NUMBA_CPU_NAME": "x86-64-v2", "NUMBA_CPU_FEATURES": "+sse4.2"},
+    "numba code for haswell, no FMA": {"NUMBA_CPU_NAME": "haswell", "NUMBA_CPU_FEATURES": "-fma"},
 }
 VARIANTS = ["fastslam1", "fastslam2", "nf-pso", "covmatch"]
 SIMULATE = (
@@ -59,6 +65,8 @@ def main() -> int:
     rows = []
     for name, extra in SETTINGS.items():
         env = {**os.environ, **extra}
+        if "NUMBA_CPU_NAME" in extra:  # compiled afresh for that CPU, not loaded from this one's cache
+            env["NUMBA_CACHE_DIR"] = str(args.out / name.replace(" ", "_") / "numba-cache")
         row = [name]
         for variant in VARIANTS:
             out = args.out / name.replace(" ", "_") / variant
