@@ -120,16 +120,32 @@ def predict_noisy(
     y += a dt sin(b + phi), phi += a dt sin(b) / L. 1 the unicycle (speed, turn rate). 2 the
     Ackermann vehicle of the Victoria Park data, pose at the rear axle's centre: the encoder wheel
     sits ``encoder_offset`` (H) left of that centre, so the centre moves at vc = a / (1 - tan(b) H /
-    L); then x += dt vc cos phi, y += dt vc sin phi, phi += dt vc tan(b) / L. The sines and cosines
-    are taken in vectorised passes (``sincos_many``) between the per-particle loops.
+    L); then x += dt vc cos phi, y += dt vc sin phi, phi += dt vc tan(b) / L.
     """
     m = poses.shape[0]
     a = np.empty(m)
     b = np.empty(m)
-    ang = np.empty(m)
     for i in range(m):
         a[i] = u0 + chol[0, 0] * normals[i, 0] + chol[0, 1] * normals[i, 1]
         b[i] = u1 + chol[1, 0] * normals[i, 0] + chol[1, 1] * normals[i, 1]
+    return _move_all(poses, a, b, model, wheelbase, dt, encoder_offset)
+
+
+@njit(cache=True)
+def _move_all(
+    poses: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    model: int,
+    wheelbase: float,
+    dt: float,
+    encoder_offset: float,
+) -> np.ndarray:
+    """Every particle moved by its own control (a[i], b[i]), by ``predict_noisy``'s models; the
+    sines and cosines in vectorised passes (``sincos_many``) between the per-particle loops."""
+    m = poses.shape[0]
+    ang = np.empty(m)
+    for i in range(m):
         ang[i] = b[i] + poses[i, 2] if model == 0 else poses[i, 2]
     s = np.empty(m)
     c = np.empty(m)
@@ -157,41 +173,6 @@ def predict_noisy(
             out[i, 1] = poses[i, 1] + vdt * s[i]
             out[i, 2] = wrap1(poses[i, 2] + b[i] * dt)
     return out
-
-
-@njit(cache=True, inline="always")
-def _move(
-    poses: np.ndarray,
-    out: np.ndarray,
-    i: int,
-    a: float,
-    b: float,
-    model: int,
-    wheelbase: float,
-    dt: float,
-    encoder_offset: float = 0.0,
-) -> None:
-    """One particle of ``predict_noisy``'s motion (its docstring), with the scalar ``sincos``."""
-    x, y, phi = poses[i, 0], poses[i, 1], poses[i, 2]
-    vdt = a * dt
-    if model == 0:
-        s, c = sincos(b + phi)
-        sb, _ = sincos(b)
-        out[i, 0] = x + vdt * c
-        out[i, 1] = y + vdt * s
-        out[i, 2] = wrap1(phi + vdt * sb / wheelbase)
-    elif model == 2:
-        tb = math.tan(b)
-        vcdt = vdt / (1.0 - tb * encoder_offset / wheelbase)
-        s, c = sincos(phi)
-        out[i, 0] = x + vcdt * c
-        out[i, 1] = y + vcdt * s
-        out[i, 2] = wrap1(phi + vcdt * tb / wheelbase)
-    else:
-        s, c = sincos(phi)
-        out[i, 0] = x + vdt * c
-        out[i, 1] = y + vdt * s
-        out[i, 2] = wrap1(phi + b * dt)
 
 
 @njit(cache=True)
@@ -386,7 +367,6 @@ def predict_with_covariance(
     written out (numba's ``@`` calls BLAS, slow for 3x3).
     """
     m = poses.shape[0]
-    out = np.empty((m, 3))
     pv_out = np.empty((m, 3, 3))
     vdt = u0 * dt
     gu = np.zeros((3, 2))
@@ -432,8 +412,7 @@ def predict_with_covariance(
             pv_out[i, r, 0] = a_[r, 0] + ga * a_[r, 2] + t[r, 0] * gu[0, 0] + t[r, 1] * gu[0, 1]
             pv_out[i, r, 1] = a_[r, 1] + gb * a_[r, 2] + t[r, 0] * gu[1, 0] + t[r, 1] * gu[1, 1]
             pv_out[i, r, 2] = a_[r, 2] + t[r, 0] * gu[2, 0] + t[r, 1] * gu[2, 1]
-        _move(poses, out, i, u0, u1, model, wheelbase, dt, encoder_offset)
-    return out, pv_out
+    return _move_all(poses, np.full(m, u0), np.full(m, u1), model, wheelbase, dt, encoder_offset), pv_out
 
 
 @njit(cache=True)

@@ -251,7 +251,7 @@ class PoseFilter:
 
 def weight_terms(logw: np.ndarray) -> tuple[np.ndarray, int, float]:
     """Normalised log-weights' weights, the index of the best particle, and Neff."""
-    w = fm.exp(logw)
+    w = W.weights(logw)
     return w, int(np.argmax(logw)), float(1.0 / fm.dot(w, w))
 
 
