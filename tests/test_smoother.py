@@ -312,6 +312,6 @@ def test_a_killed_smoother_stops_the_run_and_is_named(tmp_path):
         if p.poll() is None:
             p.kill()
     assert p.returncode != 0
-    assert "smoother died" in text, text
+    assert "run failed: smoother " in text, text  # its token's loss or its exit code, whichever comes first
     assert stopped < 2.0, f"took {stopped:.2f} s to stop"
     assert read_recording(out / "run.mcap").topics().get("smoother_pose", 0) > 5
