@@ -132,6 +132,39 @@ def predict_noisy(
 
 
 @njit(cache=True)
+def predict_noisy_steps(
+    poses: np.ndarray,
+    us: np.ndarray,
+    normals: np.ndarray,
+    chols: np.ndarray,
+    model: int,
+    wheelbase: float,
+    dts: np.ndarray,
+    encoder_offset: float,
+    ws: np.ndarray,
+    best: int,
+    estimate: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``predict_noisy`` for k steps in a row (``us`` (k, 2), ``normals`` (k, M, 2), ``chols``
+    (k, 2, 2), ``dts`` (k,)), each step followed, where ``estimate[j]``, by ``pose_moments`` under
+    ``ws`` and the pose of particle ``best``. The same calls in the same order as k steps one by one,
+    so the same bits, without k round trips through Python. Returns the poses after the last step
+    and the means (k, 3), covariances (k, 3, 3) and best poses (k, 3) (zeros where not estimated)."""
+    k = us.shape[0]
+    means = np.zeros((k, 3))
+    covs = np.zeros((k, 3, 3))
+    bests = np.zeros((k, 3))
+    for j in range(k):
+        poses = predict_noisy(poses, us[j, 0], us[j, 1], normals[j], chols[j], model, wheelbase, dts[j], encoder_offset)
+        if estimate[j]:
+            mean, cov = pose_moments(poses, ws)
+            means[j] = mean
+            covs[j] = cov
+            bests[j] = poses[best]
+    return poses, means, covs, bests
+
+
+@njit(cache=True)
 def _move_all(
     poses: np.ndarray,
     a: np.ndarray,

@@ -1,14 +1,15 @@
 """The offline engine: the services' nodes wired together in one process, no bus.
 
-Used by ``reprocess``, ``experiment`` and ``bench``. Messages are delivered in FIFO order to every
-node that consumes the topic, exactly as the bus would (nodes are insensitive to cross-topic
-order), and stamped with the same per-service sequence numbers, so the outputs equal a live run's
-byte for byte.
+Used by ``reprocess``, ``experiment`` and ``bench``. The source is read one interval between scans
+at a time; each topic's messages of that interval reach every node that consumes the topic in
+their order, several at once where a node takes them so (``handle_many``: the pose filter predicts
+an interval's steps in one kernel call), then what the nodes made of them, and so on. Nodes are
+insensitive to cross-topic order, and outputs are stamped with the same per-service sequence
+numbers as the bus stamps, so they equal a live run's byte for byte.
 """
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
@@ -32,6 +33,33 @@ def _freeze(msg: dict[str, Any]) -> dict[str, Any]:
         if isinstance(v, np.ndarray):
             v.setflags(write=False)
     return msg
+
+
+INTERVAL_LIMIT = 4096
+"""Source messages delivered together at most, should a source have no scans for long."""
+
+
+def _intervals(src: Iterator[tuple[str, str, dict[str, Any]]]) -> Iterator[list[tuple[str, str, dict[str, Any]]]]:
+    """The source's messages in runs that end with each scan: one interval between scans."""
+    run: list[tuple[str, str, dict[str, Any]]] = []
+    for item in src:
+        run.append(item)
+        if item[1] == "scan" or len(run) >= INTERVAL_LIMIT:
+            yield run
+            run = []
+    if run:
+        yield run
+
+
+def _deliver(node: Any, topic: str, msgs: list[dict[str, Any]]) -> list[Output]:
+    """``msgs`` (one topic, in order) to ``node``: at once where it takes several, else one by one."""
+    many = getattr(node, "handle_many", None)
+    if many is not None:
+        return many(topic, msgs)
+    outs: list[Output] = []
+    for msg in msgs:
+        outs.extend(node.handle(topic, msg))
+    return outs
 
 
 def sim_source(cfg: RunConfig, world: World | None = None) -> Iterator[tuple[str, str, dict[str, Any]]]:
@@ -72,25 +100,23 @@ def run_offline(
     for n in nodes:
         for t in n.inputs:
             routes.setdefault(t, []).append(n)
-    queue: deque[tuple[str, str, dict[str, Any]]] = deque()
     summary: dict[str, Any] = {}
     src = iter(sim_source(cfg) if source is None else source)
-    while True:
-        if not queue:
-            item = next(src, None)
-            if item is None:
-                break
-            queue.append(item)
-        service, topic, msg = queue.popleft()
-        _freeze(msg)
-        if sink is not None:
-            sink(service, topic, msg)
-        if topic == "summary":
-            summary = msg["summary"]
-        for node in routes.get(topic, ()):
-            outs: list[Output] = node.handle(topic, msg)
-            for t, payload in outs:
-                queue.append((node.name, t, stampers[node.name].stamp(t, payload)))
+    for wave in _intervals(src):
+        while wave:  # the interval's messages, then what the nodes made of them, and so on
+            groups: dict[str, list[dict[str, Any]]] = {}
+            for service, topic, msg in wave:
+                _freeze(msg)
+                if sink is not None:
+                    sink(service, topic, msg)
+                if topic == "summary":
+                    summary = msg["summary"]
+                groups.setdefault(topic, []).append(msg)
+            wave = []
+            for topic, msgs in groups.items():
+                for node in routes.get(topic, ()):
+                    for t, payload in _deliver(node, topic, msgs):
+                        wave.append((node.name, t, stampers[node.name].stamp(t, payload)))
     unfinished = [n.name for n in nodes if not n.finished]
     if unfinished and not partial:
         raise RuntimeError(f"input ended before {', '.join(unfinished)} finished: the source is incomplete")

@@ -104,6 +104,16 @@ class EvaluatorNode:
         return self.done
 
     def handle(self, topic: str, msg: dict[str, Any]) -> list[Output]:
+        self._take(topic, msg)
+        return self._advance()
+
+    def handle_many(self, topic: str, msgs: list[dict[str, Any]]) -> list[Output]:
+        """``handle`` of several messages of one topic, then one advance (the offline engine)."""
+        for msg in msgs:
+            self._take(topic, msg)
+        return self._advance()
+
+    def _take(self, topic: str, msg: dict[str, Any]) -> None:
         if topic == "world":
             self.truth_map = {int(i): p for i, p in zip(msg["ids"], msg["landmarks"], strict=True)}
             self.map_errors = MapErrorTracker(self.truth_map)
@@ -155,7 +165,6 @@ class EvaluatorNode:
             self.particles_seen += 1
         elif topic == "end":
             self.end = msg
-        return self._advance()
 
     def _advance(self) -> list[Output]:
         out: list[Output] = []

@@ -51,6 +51,17 @@ class PoseFilterNode:
         return self.done
 
     def handle(self, topic: str, msg: dict[str, Any]) -> list[Output]:
+        self._take(topic, msg)
+        return count_outputs(self.sent, self._advance())
+
+    def handle_many(self, topic: str, msgs: list[dict[str, Any]]) -> list[Output]:
+        """``handle`` of several messages of one topic, then one advance: the offline engine hands
+        over a scan interval's controls at once, and their prediction runs in one kernel call."""
+        for msg in msgs:
+            self._take(topic, msg)
+        return count_outputs(self.sent, self._advance())
+
+    def _take(self, topic: str, msg: dict[str, Any]) -> None:
         if topic == "world":
             if self.pf is None:
                 if msg["motion_model"] not in MOTION_MODELS or msg["wheelbase"] <= 0:
@@ -76,7 +87,6 @@ class PoseFilterNode:
                 raise InputError(f"map prior has {m} particles, this pose filter runs {self.cfg.filter.particles}")
             _accept(self.priors, msg["scan"], self.pf.scans if self.pf else 0, "map prior for scan")
             self.priors[msg["scan"]] = msg
-        return count_outputs(self.sent, self._advance())
 
     def _advance(self) -> list[Output]:
         out: list[Output] = []
@@ -96,17 +106,32 @@ class PoseFilterNode:
                     out.append((keyframe_topic(self.name), self._keyframe(self.pending, sent_with(self.sent, out))))
                 self.pending = None
                 continue
-            c = self.controls.pop(self.next_step, None)
-            if c is None:
+            run = self._control_run()
+            if not run:
                 break
-            self.consumed["control"] = c["seq"]
-            pf.predict(c["u"], c["dt"])
-            self.next_step += 1
-            if c["scan_follows"]:
-                self.pending = c
-                continue
-            out.append(self._pose(c, pf.estimate()))
+            self.consumed["control"] = run[-1]["seq"]
+            self.next_step += len(run)
+            ests = pf.predict_steps(
+                np.array([c["u"] for c in run], dtype=np.float64),
+                np.array([c["dt"] for c in run], dtype=np.float64),
+                np.array([not c["scan_follows"] for c in run]),
+            )
+            for c, est in zip(run, ests, strict=True):
+                if est is None:
+                    self.pending = c  # the run's last: its estimate comes after the scan
+                else:
+                    out.append(self._pose(c, est))
         return out
+
+    def _control_run(self) -> list[dict[str, Any]]:
+        """The buffered controls from the next step on, up to the first gap, the first one a scan
+        follows, or the last of the run (removed from the buffer)."""
+        run: list[dict[str, Any]] = []
+        while (c := self.controls.pop(self.next_step + len(run), None)) is not None:
+            run.append(c)
+            if c["scan_follows"] or c["last"]:
+                break
+        return run
 
     def _pose(self, c: dict[str, Any], est: dict[str, Any]) -> Output:
         if c["last"]:

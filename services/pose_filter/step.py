@@ -143,36 +143,62 @@ class PoseFilter:
         accumulate the motion covariance Pv = Gv Pv Gvᵀ + Gu Q Guᵀ instead. The control is first
         scaled by the scenario's calibration (speed_scale, turn_scale) when it has one.
         """
+        if not self.with_cov:
+            self.predict_steps(np.array(u, dtype=np.float64)[None], np.array([dt], dtype=np.float64), np.zeros(1, bool))
+            return
         if self.u_scale is not None:
             u = u * self.u_scale
-        q, q_chol = self._control_noise(u, dt)
-        if self.with_cov:
-            self.poses, self.pv = K.predict_with_covariance(
-                self.poses,
-                self.pv,
-                float(u[0]),
-                float(u[1]),
-                q,
-                self.motion.code,
-                self.motion.wheelbase,
-                float(dt),
-                self.motion.encoder_offset,
-            )
-            return
-        if self._interval_rng is None:  # one generator per interval between scans, seeded by its index
-            self._interval_rng = step_rng(self.seed, POSE_PREDICT, self.scans)
-        normals = self._interval_rng.standard_normal((len(self.poses), 2))
-        self.poses = K.predict_noisy(
+        q, _ = self._control_noise(u, dt)
+        self.poses, self.pv = K.predict_with_covariance(
             self.poses,
+            self.pv,
             float(u[0]),
             float(u[1]),
-            normals,
-            q_chol,
+            q,
             self.motion.code,
             self.motion.wheelbase,
             float(dt),
             self.motion.encoder_offset,
         )
+
+    def predict_steps(self, us: np.ndarray, dts: np.ndarray, estimate: np.ndarray) -> list[dict[str, Any] | None]:
+        """``predict`` by each control of ``us`` (k, 2) over ``dts`` (k,) in turn, and the estimate
+        after each step where ``estimate`` (k,) says so (else None). For the samplers that draw
+        control noise, the k steps are one kernel call; the bits equal k calls of ``predict`` and
+        ``estimate`` (the same draws from the interval's generator, the same arithmetic)."""
+        if self.with_cov:
+            out: list[dict[str, Any] | None] = []
+            for u, dt, want in zip(us, dts, estimate, strict=True):
+                self.predict(u, float(dt))
+                out.append(self.estimate() if want else None)
+            return out
+        k = len(us)
+        if self.u_scale is not None:
+            us = us * self.u_scale
+        chols = np.empty((k, 2, 2))
+        for j in range(k):
+            chols[j] = self._control_noise(us[j], float(dts[j]))[1]
+        if self._interval_rng is None:  # one generator per interval between scans, seeded by its index
+            self._interval_rng = step_rng(self.seed, POSE_PREDICT, self.scans)
+        normals = self._interval_rng.standard_normal((k, len(self.poses), 2))
+        w, best, neff = self._terms()
+        self.poses, means, covs, bests = K.predict_noisy_steps(
+            self.poses,
+            us,
+            normals,
+            chols,
+            self.motion.code,
+            self.motion.wheelbase,
+            dts,
+            self.motion.encoder_offset,
+            w,
+            best,
+            estimate,
+        )
+        return [
+            {"mean": means[j], "cov": covs[j], "best": bests[j], "neff": neff} if estimate[j] else None
+            for j in range(k)
+        ]
 
     def _control_noise(self, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The control noise covariance of this step and its Cholesky factor, both (2, 2).
@@ -243,10 +269,14 @@ class PoseFilter:
         Neff. The log-weights change only at scans (every update assigns a new array), so their
         exponentials, best index and Neff are kept for the control steps between: at 10,000
         particles that exponential was 6 % of a run."""
+        return estimate_with(self.poses, *self._terms())
+
+    def _terms(self) -> tuple[np.ndarray, int, float]:
+        """``weight_terms`` of the current log-weights, computed once per scan (``estimate``)."""
         terms = self._weight_terms
         if terms is None or terms[0] is not self.logw:
             terms = self._weight_terms = (self.logw, *weight_terms(self.logw))
-        return estimate_with(self.poses, *terms[1:])
+        return terms[1:]
 
 
 def weight_terms(logw: np.ndarray) -> tuple[np.ndarray, int, float]:
