@@ -105,9 +105,7 @@ class LandmarkMaps:
             while g > gen:
                 rows = self._history[g - 1 - self._base][rows]
                 g -= 1
-            cs = stale[self._gen[stale] == gen]
-            self._means[:, cs] = self._means[rows[:, None], cs[None, :]]
-            self._covs[:, cs] = self._covs[rows[:, None], cs[None, :]]
+            K.permute_columns(self._means, self._covs, rows, stale[self._gen[stale] == gen])
         self._gen[stale] = now
 
     def _bring_all(self) -> None:
