@@ -22,7 +22,7 @@ SIM_DETECTION = 7  # missed detections and clutter (scenarios that have them)
 
 def step_rng(seed: int, stream: int, step: int) -> np.random.Generator:
     """A fresh generator for (seed, stream, step): ``np.random.default_rng([seed, stream, step])``,
-    the same stream, seeded through ``StepSeed`` (a tenth of ``SeedSequence``'s cost)."""
+    the same stream, seeded through ``StepSeed`` (about a quarter of ``SeedSequence``'s cost)."""
     return np.random.Generator(np.random.PCG64(StepSeed((int(seed), int(stream), int(step)))))
 
 

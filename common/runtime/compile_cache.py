@@ -24,7 +24,7 @@ from pathlib import Path
 
 from swarmslam.common.config import RunConfig
 
-_KERNEL_SOURCES = ("kernels.py", "fmath.py")
+_KERNEL_SOURCES = ("kernels.py", "fmath.py", "rng.py")
 _COMMON = Path(__file__).resolve().parents[1]
 
 
