@@ -51,8 +51,7 @@ class PoseFilterNode:
         return self.done
 
     def handle(self, topic: str, msg: dict[str, Any]) -> list[Output]:
-        self._take(topic, msg)
-        return count_outputs(self.sent, self._advance())
+        return self.handle_many(topic, [msg])
 
     def handle_many(self, topic: str, msgs: list[dict[str, Any]]) -> list[Output]:
         """``handle`` of several messages of one topic, then one advance: the offline engine hands
