@@ -28,6 +28,12 @@ def test_the_exported_revision_is_what_the_child_imports(tmp_path):
         [sys.executable, "-c", C._CHILD, str(pkgs), "bench", "--help"], capture_output=True, text=True, check=True
     ).stdout
     assert "--skip-pipeline" in help_text
+    # what the bench child starts (the pipeline's services, as python -m) imports the revision too
+    grandchild = "import subprocess, sys; subprocess.run([sys.executable, '-c', 'import swarmslam.common as c; print(c.__file__)'])"
+    out = subprocess.run(
+        [sys.executable, "-c", grandchild], capture_output=True, text=True, check=True, env=C.child_env(pkgs)
+    )
+    assert out.stdout.strip().startswith(str(tmp_path)), out.stdout
 
 
 def test_bench_options_pass_through_without_compare_and_json():

@@ -68,6 +68,16 @@ def export_revision(commit: str, repo: Path = REPO, cache: Path = CACHE) -> Path
     return pkgs
 
 
+def child_env(pkgs: Path | None) -> dict[str, str]:
+    """The bench child's environment: with ``pkgs`` first on PYTHONPATH, so that the processes it
+    starts (the pipeline's services, ``python -m swarmslam...``) import that revision too, not the
+    installed one."""
+    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    if pkgs is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(pkgs), *filter(None, [os.environ.get("PYTHONPATH")])])
+    return env
+
+
 def run_bench(pkgs: Path | None, argv: list[str], label: str) -> dict[str, Any]:
     """Run ``swarmslam bench argv`` in a child (``pkgs``: an exported revision; None: this one);
     return its JSON report. Its table goes to this process's output, headed by ``label``."""
@@ -78,7 +88,7 @@ def run_bench(pkgs: Path | None, argv: list[str], label: str) -> dict[str, Any]:
         else:
             cmd = [sys.executable, "-c", _CHILD, str(pkgs)]
         print(f"\n=== {label} ===", flush=True)
-        p = subprocess.run([*cmd, "bench", *argv, "--json", str(out)], env={**os.environ, "PYTHONHASHSEED": "0"})
+        p = subprocess.run([*cmd, "bench", *argv, "--json", str(out)], env=child_env(pkgs))
         if not out.exists():
             raise RuntimeError(f"the bench of {label} wrote no report (exit {p.returncode})")
         return json.loads(out.read_text())
