@@ -119,7 +119,7 @@ def trial(
         lost=s.get("messages_lost"),
         stall_s=(s.get("source_stalls") or {}).get("longest_s"),
         recording_complete=rec.complete,
-        recorded_controls=rec.topics().get("control", 0),
+        recorded_intervals=rec.topics().get("control", 0),
         monitor=(s.get("best_effort") or {}).get("monitor"),
     )
     if not ref:  # the offline reference, once, from the first run's exact configuration

@@ -81,7 +81,7 @@ def trial(service: str, out: Path, rate: float, rng: random.Random) -> dict:
         "exit_code": p.returncode,
         "named": f"{service} died" in text or f"{service} exited" in text or f"{service} failed" in text,
         "recording_complete": rec.complete,
-        "recorded_controls": recorded,
+        "recorded_intervals": recorded,
         "failure": summary.get("failure"),
     }
     if service == "recorder":

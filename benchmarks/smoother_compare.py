@@ -44,6 +44,7 @@ import numpy as np
 
 from swarmslam.common.association import known_only
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
+from swarmslam.common.intervals import split_steps
 from swarmslam.common.messages import decode
 from swarmslam.common.models import sensor_poses
 from swarmslam.common.recording import read_recording
@@ -110,10 +111,12 @@ def timed_pass(
             point = msg.get("truth_point")
         elif topic == "control":
             assert sm is not None
-            sm.predict(msg["u"], msg["dt"])
+            for u, dt in zip(msg["u"], msg["dt"], strict=True):
+                sm.predict(u, float(dt))
         elif topic == "truth":
-            if msg.get("valid", True):
-                truth[msg["step"]] = msg["pose"]
+            for m in split_steps(topic, msg):
+                if m.get("valid", True):
+                    truth[m["step"]] = m["pose"]
         elif topic == "scan":
             assert sm is not None
             scan = msg if sm.ml else known_only(msg)

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common.intervals import split_steps
 from swarmslam.common.messages import decode
 from swarmslam.common.models import sensor_poses, wrap
 from swarmslam.common.recording import read_recording
@@ -99,11 +100,11 @@ def path_errors(run_dir: Path) -> dict[str, Any]:
     poses: dict[int, np.ndarray] = {}
     truth: dict[int, tuple[float, np.ndarray]] = {}
     for m in rec.messages:
-        msg = decode(m.topic, m.data)
-        if m.topic == "pose":
-            poses[msg["step"]] = msg["mean"]
-        elif msg.get("valid") is not False:
-            truth[msg["step"]] = (msg["t"], msg["pose"][:2])
+        for msg in split_steps(m.topic, decode(m.topic, m.data)):
+            if m.topic == "pose":
+                poses[msg["step"]] = msg["mean"]
+            elif msg.get("valid") is not False:
+                truth[msg["step"]] = (msg["t"], msg["pose"][:2])
     steps = sorted(s for s in truth if s in poses)
     est = sensor_poses(np.array([poses[s] for s in steps]), np.array(SENSOR_OFFSET))[:, :2]
     gps = np.array([truth[s][1] for s in steps])
@@ -136,7 +137,7 @@ def draw(run_dir: Path, row: dict[str, Any], path: Path) -> None:
     from matplotlib.figure import Figure
 
     rec = read_recording(run_dir / RECORDING_NAME, topics=("pose",))
-    est = sensor_poses(np.array([decode(m.topic, m.data)["mean"] for m in rec.messages]), np.array(SENSOR_OFFSET))
+    est = sensor_poses(np.concatenate([decode(m.topic, m.data)["mean"] for m in rec.messages]), np.array(SENSOR_OFFSET))
     trace = row["trace"]
     gps = np.array(trace["gps"])
     fig = Figure(figsize=(11, 5.5), layout="constrained")

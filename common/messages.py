@@ -20,7 +20,7 @@ F, I, S, B, D, ANY = "float", "int", "str", "bool", "dict", "any"
 
 
 def A(dtype: str, *shape: int | str) -> tuple[str, str, tuple[int | str, ...]]:
-    """Array field spec: dtype 'f8' or 'i8', shape of ints and size letters."""
+    """Array field spec: dtype 'f8', 'i8' or '?' (bool), shape of ints and size letters."""
     return ("array", dtype, shape)
 
 
@@ -46,10 +46,19 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "truth_point?": A("f8", 2),
         "truth_heading?": B,
     },
-    "control": {"step": I, "t": F, "dt": F, "u": A("f8", 2), "scan_follows": B, "last": B},
-    # valid: absent or True for a simulator; an importer of real data sets it, False where the
-    # reference has no pose (a Vicon gap): the pose is then a placeholder and is not scored
-    "truth": {"step": I, "t": F, "pose": A("f8", 3), "valid?": B},
+    # control, truth and pose hold one scan interval each (common/intervals.py): T consecutive
+    # control steps from ``step`` on, up to the step a scan follows or the run's last
+    "control": {
+        "step": I,
+        "t": A("f8", "T"),
+        "dt": A("f8", "T"),
+        "u": A("f8", "T", 2),
+        "scan_follows": B,  # a scan follows the last step
+        "last": B,  # the last step is the run's last
+    },
+    # valid: absent for a simulator; an importer of real data sets it, False where the reference
+    # has no pose (a Vicon gap, a GPS dropout): the pose is then a placeholder and is not scored
+    "truth": {"step": I, "t": A("f8", "T"), "pose": A("f8", "T", 3), "valid?": A("?", "T")},
     "scan": {"scan": I, "step": I, "t": F, "ids": A("i8", "n"), "z": A("f8", "n", 2)},
     "end": {"step": I, "scans": I, "t": F},
     # mapper -> pose filter
@@ -80,14 +89,15 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         # ml association: per particle and observation, the landmark's label, -1 new, -2 rejected
         "assoc?": A("i8", "M", "n"),
     },
+    # per control step of the interval: weighted mean, covariance, best particle, Neff, scans done
     "pose": {
         "step": I,
-        "t": F,
-        "mean": A("f8", 3),
-        "cov": A("f8", 3, 3),
-        "best": A("f8", 3),
-        "neff": F,
-        "scans": I,
+        "t": A("f8", "T"),
+        "mean": A("f8", "T", 3),
+        "cov": A("f8", "T", 3, 3),
+        "best": A("f8", "T", 3),
+        "neff": A("f8", "T"),
+        "scans": A("i8", "T"),
         "last": B,
     },
     # mapper -> evaluator
@@ -170,6 +180,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 OUTPUT_TOPICS = ("map_prior", "particles", "pose", "map", "map_final", "metrics", "summary")
 MAP_CHUNK = 1000  # landmarks per map_final message
 ONE_OF = {"map_prior": ("ids", "labels"), "map": ("ids", "labels")}  # exactly one of these fields
+NONEMPTY = {"control": "T", "truth": "T", "pose": "T"}  # a size letter that must be at least 1
 INPUT_TOPICS = ("world", "control", "truth", "scan", "end")
 # State keyframes (RunConfig.keyframe_every): recomputed by replay like the outputs, byte for byte.
 KEYFRAME_PREFIX = "keyframe/"
@@ -179,6 +190,16 @@ SMOOTHER_TOPICS = ("smoother_pose", "smoother_path", "smoother_map")
 SMOOTHER_CHUNK = 1000  # poses per smoother_path message, landmarks per smoother_map message
 RECOMPUTED_TOPICS = OUTPUT_TOPICS + KEYFRAME_TOPICS + SMOOTHER_TOPICS
 MAX_SIZE = 10_000_000  # no array dimension may claim more than this
+
+
+def sim_time(msg: dict[str, Any]) -> float | None:
+    """A message's simulated time: its ``t``, or its last step's for a batched one (None without)."""
+    t = msg.get("t")
+    if isinstance(t, float):
+        return t
+    if isinstance(t, np.ndarray) and t.ndim == 1 and len(t):
+        return float(t[-1])
+    return None
 
 
 def keyframe_topic(service: str) -> str:
@@ -294,6 +315,8 @@ def validate(topic: str, msg: Any) -> dict[str, Any]:
     if len(msg) > len(allowed) or not allowed.issuperset(msg):
         extra = set(msg) - allowed
         raise MessageError(topic, f"unexpected fields {sorted(map(str, extra))}")
+    if sizes.get(NONEMPTY.get(topic, ""), 1) < 1:
+        raise MessageError(topic, "holds no step: a batch holds at least one")
     either = ONE_OF.get(topic)
     if either is not None and sum(msg.get(name) is not None for name in either) != 1:
         raise MessageError(topic, f"exactly one of {' and '.join(map(repr, either))} must be present")

@@ -23,6 +23,8 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from swarmslam.common.migrations import batch_intervals
+
 MESSAGE_ENCODING = "msgpack"
 METADATA_NAME = "swarmslam"
 CHUNK_SIZE = 128 * 1024
@@ -44,9 +46,16 @@ _DAMAGE_ERRORS = (McapError, EOFError, struct.error, ValueError, KeyError, zstan
 
 
 class RecordingWriter:
-    """Append messages to an MCAP file, a channel per topic, flushing chunks periodically."""
+    """Append messages to an MCAP file, a channel per topic, flushing chunks periodically.
+
+    The metadata names this code's ``FORMAT_VERSION`` unless it names one; ``format_version``
+    None writes none (what swarmslam wrote before the field: format 1).
+    """
 
     def __init__(self, path: str | Path, metadata: dict[str, Any], flush_interval: float = 0.1) -> None:
+        metadata = {"format_version": FORMAT_VERSION, **metadata}
+        if metadata["format_version"] is None:
+            del metadata["format_version"]
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed by finish()
@@ -91,10 +100,10 @@ class RecordedMessage:
     data: bytes
 
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 """The message format this code writes and reads: the metadata's ``format_version``
 (docs/formats.md, "Format versions"). A recording without one predates the field; its streams are
-format 1's."""
+format 1's. Format 2 carries ``control``, ``truth`` and ``pose`` one scan interval per message."""
 
 
 class FormatError(ValueError):
@@ -130,7 +139,7 @@ class Recording:
         return [m for m in self.messages if m.topic == topic]
 
 
-MIGRATIONS: dict[int, Callable[[Recording], Recording]] = {}
+MIGRATIONS: dict[int, Callable[[Recording], Recording]] = {1: batch_intervals}
 """``MIGRATIONS[k]`` rewrites a format-k recording's messages as format k+1 (in memory): a format
 change adds one, so older recordings still reprocess."""
 
@@ -223,7 +232,19 @@ def read_recording(
             SalvageWarning,
             stacklevel=2,
         )
-    return upgrade_format(rec) if upgrade else rec
+    if not upgrade:
+        return rec
+    if recording_format(rec.metadata) < FORMAT_VERSION and (keep is not None or select is not None):
+        # a migration may need the streams left out (intervals are told by the controls): migrate
+        # the whole file, then keep what was asked for
+        rec = upgrade_format(read_recording(path, warn=False, upgrade=False))
+        rec.messages = [
+            m
+            for m in rec.messages
+            if (keep is None or m.topic in keep) and (select is None or select(m.topic, m.sequence))
+        ]
+        return rec
+    return upgrade_format(rec)
 
 
 def iter_inputs(rec: Recording, topics: tuple[str, ...]) -> Iterator[RecordedMessage]:

@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 
 from swarmslam.common import codec
 from swarmslam.common.cli.main import build_parser, main
+from swarmslam.common.intervals import STEP_TOPICS, split_steps
 from swarmslam.common.recording import RecordingWriter, SalvageWarning, read_recording
 from swarmslam.common.tools.export.foxglove import export_foxglove
 from swarmslam.common.tools.export.stream import stream_recording
@@ -58,7 +59,7 @@ def read_foxglove(path: Path) -> tuple[Decoded, dict[str, str], dict[str, dict[s
 def decoded_recording(path: Path) -> dict[str, list[dict[str, Any]]]:
     msgs: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for topic, _, m in stream_recording(path):
-        msgs[topic].append(m)
+        msgs[topic].extend(split_steps(topic, m) if topic in STEP_TOPICS else [m])  # per step
     return msgs
 
 

@@ -15,6 +15,7 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
 from swarmslam.common.cli.main import main
+from swarmslam.common.intervals import STEP_TOPICS, split_steps
 from swarmslam.common.tools.export.ros2 import TOPICS, export_ros2
 from swarmslam.common.tools.export.stream import stream_recording
 
@@ -34,7 +35,7 @@ def bag(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             msgs[c.topic].append((t, ts.deserialize_cdr(raw, c.msgtype)))
     src: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for topic, _, m in stream_recording(REFERENCE):
-        src[topic].append(m)
+        src[topic].extend(split_steps(topic, m) if topic in STEP_TOPICS else [m])  # per step
     return {"out": out, "res": res, "kinds": kinds, "msgs": msgs, "src": src}
 
 

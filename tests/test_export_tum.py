@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from swarmslam.common.cli.main import main
+from swarmslam.common.intervals import join_steps, split_steps
 from swarmslam.common.tools.export.stream import stream_recording
 from swarmslam.common.tools.export.tum import EST_NAME, TRUE_NAME, export_tum, path_fit_rmse, read_tum
 from swarmslam.common.tools.replay import load_recording, recorded_config, reprocess
@@ -25,11 +26,12 @@ def scored_steps(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sim times, estimates and truths of every step whose truth is valid: what the evaluator scores."""
     truth: dict[int, np.ndarray | None] = {}
     pose: dict[int, tuple[float, np.ndarray]] = {}
-    for topic, _, m in stream_recording(path, ("truth", "pose")):
-        if topic == "truth":
-            truth[m["step"]] = None if m.get("valid") is False else m["pose"]
-        else:
-            pose[m["step"]] = (m["t"], m["mean"])
+    for topic, _, batch in stream_recording(path, ("truth", "pose")):
+        for m in split_steps(topic, batch):
+            if topic == "truth":
+                truth[m["step"]] = None if m.get("valid") is False else m["pose"]
+            else:
+                pose[m["step"]] = (m["t"], m["mean"])
     steps = sorted(s for s in pose if truth.get(s) is not None)
     return (
         np.array([pose[s][0] for s in steps]),
@@ -121,25 +123,15 @@ def test_truth_of_a_point_off_the_pose_without_heading(tmp_path: Path) -> None:
     }
     w = RecordingWriter(tmp_path / "gps.mcap", {})
     w.write("world", codec.pack({"seq": 0, **world}), 0, 0)
+    truth, poses = [], []
     for k in range(1, 4):
         t, mean = 0.1 * k, np.array([float(k), 0.0, math.pi / 2])
-        w.write(
-            "truth",
-            codec.pack({"seq": k - 1, "step": k, "t": t, "pose": np.array([k, 1.0, 0.0]), "valid": k != 2}),
-            0,
-            0,
+        truth.append({"step": k, "t": t, "pose": np.array([k, 1.0, 0.0]), "valid": k != 2})
+        poses.append(
+            {"step": k, "t": t, "mean": mean, "cov": np.eye(3), "best": mean, "neff": 1.0, "scans": 0, "last": k == 3}
         )
-        pose = {
-            "step": k,
-            "t": t,
-            "mean": mean,
-            "cov": np.eye(3),
-            "best": mean,
-            "neff": 1.0,
-            "scans": 0,
-            "last": k == 3,
-        }
-        w.write("pose", codec.pack({"seq": k - 1, **pose}), 0, 0)
+    w.write("truth", codec.pack({"seq": 0, **join_steps("truth", truth)}), 0, 0)  # one interval of 3 steps
+    w.write("pose", codec.pack({"seq": 0, **join_steps("pose", poses)}), 0, 0)
     w.finish()
     res = export_tum(tmp_path / "gps.mcap", tmp_path / "tum")
     est, true = read_tum(tmp_path / "tum" / EST_NAME), read_tum(tmp_path / "tum" / TRUE_NAME)

@@ -21,7 +21,8 @@ from pathlib import Path
 import psutil
 import pytest
 
-from swarmslam.common import codec
+from swarmslam.common import codec, messages
+from swarmslam.common.intervals import steps_in
 from swarmslam.common.messages import OUTPUT_TOPICS
 from swarmslam.common.recording import read_recording
 from swarmslam.common.runtime.processes import find_service
@@ -163,7 +164,7 @@ def test_frozen_recorder_pauses_the_simulator_and_loses_nothing(tmp_path):
     assert s["source_stalls"]["longest_s"] > 0.5 * freeze, s["source_stalls"]
     assert held_cpu < 0.5, f"the simulator computed for {held_cpu:.2f} s of the {freeze} s freeze"
     topics = read_recording(out / "run.mcap").topics()
-    assert topics["control"] == topics["pose"] == s["steps"] and topics["metrics"] == s["scans"] > 3 * 200
+    assert topics["control"] == topics["pose"] == s["scans"] + 1 and topics["metrics"] == s["scans"] > 3 * 200
 
 
 @pytest.mark.parametrize("service", ["sim", "evaluator", "recorder"])
@@ -182,7 +183,7 @@ def test_a_killed_service_stops_the_run_and_is_named(tmp_path, service):
     s = json.loads((out / "summary.json").read_text())
     assert s["failed_services"] == [service]
     rec = read_recording(out / "run.mcap", warn=False)  # salvaged up to the kill if the recorder died
-    assert rec.topics().get("control", 0) > 100
+    assert sum(steps_in(messages.decode("control", m.data)) for m in rec.by_topic("control")) > 100
 
 
 @pytest.mark.parametrize("case", ["world", "config"])

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from swarmslam.common.cli.main import main
+from swarmslam.common.intervals import STEP_TOPICS, split_steps
 from swarmslam.common.tools.export.foxglove import export_foxglove
 from swarmslam.common.tools.export.ros2 import export_ros2
 from swarmslam.common.tools.export.tum import EST_NAME, TRUE_NAME, export_tum, read_tum
@@ -71,7 +72,7 @@ def by_topic(path: Path) -> dict[str, list[dict[str, Any]]]:
 
     out: dict[str, list[dict[str, Any]]] = {}
     for topic, _, m in stream_recording(path):
-        out.setdefault(topic, []).append(m)
+        out.setdefault(topic, []).extend(split_steps(topic, m) if topic in STEP_TOPICS else [m])  # per step
     return out
 
 

@@ -20,6 +20,7 @@ from rerun.chunk import RrdReader
 from swarmslam.common import codec, messages
 from swarmslam.common.cli.main import build_parser, main
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
+from swarmslam.common.intervals import STEP_TOPICS, split_steps
 from swarmslam.common.recording import RecordingWriter, read_recording
 from swarmslam.common.tools.offline import run_offline
 from swarmslam.services.monitor import bridge as mb
@@ -68,7 +69,8 @@ def write_recording(path: Path, cfg: RunConfig, extra: list[tuple[str, dict[str,
 
     def put(topic: str, msg: dict[str, Any]) -> None:
         nonlocal last_t
-        last_t = float(msg.get("t", last_t))
+        t = messages.sim_time(msg)
+        last_t = last_t if t is None else t
         w.write(topic, codec.pack(msg), int(last_t * 1e9), msg["seq"])
 
     def status(payload: dict[str, Any]) -> None:
@@ -146,15 +148,18 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     )
     mcap = tmp / "run.mcap"
     write_recording(mcap, cfg)
-    msgs: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for m in read_recording(mcap).messages:
-        msgs[schema_topic(m.topic)].append(messages.decode(schema_topic(m.topic), m.data))
+    msgs: dict[str, list[dict[str, Any]]] = defaultdict(list)  # control, truth and pose per step
+    recorded = read_recording(mcap).messages
+    for m in recorded:
+        msg = messages.decode(schema_topic(m.topic), m.data)
+        msgs[schema_topic(m.topic)].extend(split_steps(m.topic, msg) if m.topic in STEP_TOPICS else [msg])
     t0 = time.monotonic()
     res = convert_recording(mcap, tmp / "a.rrd")
     return {
         "tmp": tmp,
         "mcap": mcap,
         "msgs": msgs,
+        "recorded": len(recorded),
         "res": res,
         "rrd": tmp / "a.rrd",
         "read": read_rrd(tmp / "a.rrd"),
@@ -165,7 +170,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 def test_conversion_reports_what_it_did(run: dict[str, Any]) -> None:
     res = run["res"]
     assert res.rrd == run["rrd"] and res.rrd.stat().st_size > 0
-    assert res.messages == sum(len(v) for v in run["msgs"].values())
+    assert res.messages == run["recorded"]
     assert (res.rejected, res.draw_failures, res.complete) == (0, 0, True)
 
 

@@ -82,7 +82,9 @@ def test_multiprocess_run_over_zenoh_matches_offline(small_world, tmp_path):
     topics = rec.topics()
     for t in ("world", "control", "truth", "scan", "end", *OUTPUT_TOPICS):
         assert topics.get(t, 0) > 0 or t == "map_final", t  # map_final: unknown association only
-    assert topics["control"] == topics["truth"] == topics["pose"] == 1737
+    assert (
+        topics["control"] == topics["truth"] == topics["pose"] == 218
+    )  # 1,737 steps in 217 scans' intervals and one more
     assert topics["scan"] == topics["particles"] == topics["map"] == topics["map_prior"] == topics["metrics"] == 217
     # every output message equals the offline engine's, byte for byte
     cfg = short_config(small_world, "fastslam1", particles=10, seed=4)

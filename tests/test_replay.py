@@ -53,6 +53,7 @@ from swarmslam.common.tools.replay import (
 )
 from tests.waiting import wait_until
 
+FORMAT1 = Path(__file__).resolve().parents[1] / "recordings" / "reference" / "format1.mcap"
 WORLD = {
     "landmarks": [[10, -8], [30, -8], [50, 8], [50, 32], [30, 48], [10, 48], [-8, 30], [-8, 10], [20, 20], [30, 25]],
     "waypoints": [[0, 0], [40, 0], [40, 40], [0, 40]],
@@ -121,15 +122,15 @@ def test_changed_parameter_reports_first_difference(recorded: Path, cfg: RunConf
     assert not result.identical
     first = result.first
     assert first is not None
-    # The first output in file order is the pose estimate after the first control step: a mean
-    # over a different particle set.
-    assert (first.topic, first.index, first.sequence_a, first.reason) == ("pose", 0, 0, "bytes differ")
-    assert first.field is not None and first.field.path == "mean" and first.field.index == (0,)
-    assert first.field.a != first.field.b
-    assert result.channels["map_prior"].first is not None
-    assert result.channels["map_prior"].first.field.path == "mean"  # M x K x 2: 5 vs 8 particles
+    # The first output in file order is the first scan's map prior, for 5 particles against 8.
+    assert (first.topic, first.index, first.sequence_a, first.reason) == ("map_prior", 0, 0, "bytes differ")
+    assert first.field is not None and first.field.path == "mean"  # M x K x 2: 5 vs 8 particles
+    # The first interval's estimates: means over a different particle set, from the first step on.
+    pose = result.channels["pose"].first
+    assert pose is not None and pose.index == 0 and pose.field is not None
+    assert pose.field.path == "mean" and pose.field.index == (0, 0) and pose.field.a != pose.field.b
     assert all(c.count_a == c.count_b for c in result.channels.values())
-    assert "first difference: pose message 0 (seq 0" in result.describe()
+    assert "first difference: map_prior message 0 (seq 0" in result.describe()
 
 
 def test_first_field_difference_walks_maps_lists_and_array_bits() -> None:
@@ -201,7 +202,7 @@ def test_reprocessing_a_truncated_recording_gives_a_prefix_of_the_outputs(record
 
 KILLED_WRITER = """
 import sys, time
-from swarmslam.common import codec
+from swarmslam.common import codec, messages
 from swarmslam.common.config import RunConfig
 from swarmslam.common.recording import RecordingWriter
 from swarmslam.common.tools.offline import sim_source
@@ -209,8 +210,8 @@ import json
 cfg = RunConfig.from_dict(json.loads(sys.argv[2]))
 w = RecordingWriter(sys.argv[1], {"config": cfg.to_dict()}, flush_interval=0.02)
 for _, topic, msg in sim_source(cfg):
-    w.write(topic, codec.pack(msg), int(round(msg.get("t", 0.0) * 1e9)), msg["seq"])
-    time.sleep(0.001)
+    w.write(topic, codec.pack(msg), int(round((messages.sim_time(msg) or 0.0) * 1e9)), msg["seq"])
+    time.sleep(0.005)
 """
 
 
@@ -366,11 +367,9 @@ def test_diff_tells_last_bit_float_differences_from_real_ones():
 
 
 def _rewrite_format(src: Path, dst: Path, version: int | None) -> None:
-    """A copy of ``src`` whose metadata names ``version`` (None: no format_version at all)."""
+    """A copy of ``src``, bytes unchanged, whose metadata names ``version`` (None: no format_version at all)."""
     rec = load_recording(src, upgrade=False)
-    meta = {k: v for k, v in rec.metadata.items() if k != "format_version"}
-    if version is not None:
-        meta["format_version"] = version
+    meta = {**rec.metadata, "format_version": version}
     w = RecordingWriter(dst, meta)
     for m in rec.messages:
         w.write(m.topic, m.data, m.log_time, m.sequence)
@@ -381,9 +380,9 @@ def test_recordings_carry_their_format_version(recorded: Path, tmp_path: Path, c
     """New recordings name the format; an unversioned one reads as format 1 and reprocesses; a newer
     one is refused saying which version and what to do; a missing migration is refused too."""
     rec = load_recording(recorded)
-    assert rec.metadata["format_version"] == FORMAT_VERSION == 1
-    old = tmp_path / "unversioned.mcap"
-    _rewrite_format(recorded, old, None)
+    assert rec.metadata["format_version"] == FORMAT_VERSION == 2
+    old = tmp_path / "unversioned.mcap"  # format 1's streams, without the field, as it began
+    _rewrite_format(FORMAT1, old, None)
     assert cli.main(["info", str(old)]) == 0
     assert "format      1 (unversioned" in capsys.readouterr().out
     s = reprocess(old, tmp_path / "re", record=False)

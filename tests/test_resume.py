@@ -103,8 +103,8 @@ def test_keyframe_point_and_counts(recordings):
             assert kf["seq"] == i and kf["scan"] == 20 * i + 19 and kf["service"] == service
             assert kf["sent"].get(messages.keyframe_topic(service), 0) == i
     kf = messages.decode("keyframe", rec.by_topic("keyframe/pose_filter")[2].data)
-    assert kf["sent"] == {"particles": 60, "pose": kf["step"], "keyframe/pose_filter": 2}
-    assert kf["inputs"] == {"control": kf["step"] - 1, "scan": 59, "map_prior": 59}
+    assert kf["sent"] == {"particles": 60, "pose": 60, "keyframe/pose_filter": 2}  # pose: one per interval
+    assert kf["inputs"] == {"control": 59, "scan": 59, "map_prior": 59}
     kf = messages.decode("keyframe", rec.by_topic("keyframe/mapper")[2].data)
     assert kf["sent"] == {"map_prior": 60, "map": 60, "keyframe/mapper": 2}
     assert kf["inputs"] == {"scan": 59, "particles": 59}

@@ -85,11 +85,12 @@ def test_nodes_reject_inconsistent_inputs():
     with pytest.raises(InputError, match="ancestor"):
         m.handle("particles", bad)
     pf = PoseFilterNode(cfg)
-    c = {"seq": 0, "step": 1, "t": 0.025, "dt": 0.025, "u": np.array([3.0, 0.0]), "scan_follows": False, "last": False}
+    one = np.array([0.025])
+    c = {"seq": 0, "step": 1, "t": one, "dt": one, "u": np.array([[3.0, 0.0]]), "scan_follows": False, "last": False}
     pf.handle("control", c)
     with pytest.raises(InputError, match="repeat"):
         pf.handle("control", c)
-    assert EvaluatorNode(cfg).handle("truth", {"seq": 0, "step": 1, "t": 0.025, "pose": np.zeros(3)}) == []
+    assert EvaluatorNode(cfg).handle("truth", {"seq": 0, "step": 1, "t": one, "pose": np.zeros((1, 3))}) == []
 
 
 # -- gaps and hostile input over the bus, for every consuming service ---------------------------

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from swarmslam.common.intervals import steps_in
 from swarmslam.common.messages import decode
 from swarmslam.common.models import wrap
 from swarmslam.common.recording import read_recording
@@ -109,7 +110,8 @@ def test_synthetic_recording_reprocesses_and_skips_steps_without_truth(synthetic
     out = tmp_path / "synthetic.mcap"
     import_utias(synthetic, 1, out, odometry_delay=0.0)
     rec = read_recording(out)
-    assert rec.topics() == {"world": 1, "truth": 6, "control": 6, "scan": 4, "end": 1}
+    assert rec.topics() == {"world": 1, "truth": 5, "control": 5, "scan": 4, "end": 1}  # 6 steps, 4 scans
+    assert sum(steps_in(decode("control", m.data)) for m in rec.by_topic("control")) == 6
     cfg = recorded_config(rec)
     assert cfg.scenario.name == "utias" and cfg.scenario.motion_model == "unicycle"
     assert cfg.world == "utias:MRCLAM_Synthetic:robot1" and cfg.filter.gate_probability == 0.999

@@ -15,6 +15,7 @@ import pytest
 import scipy.io
 
 from swarmslam.common.cli.main import main
+from swarmslam.common.intervals import steps_in
 from swarmslam.common.messages import decode
 from swarmslam.common.recording import read_recording
 from swarmslam.common.tools.importers.utias import to_ticks
@@ -180,7 +181,8 @@ def test_synthetic_recording_validates_and_reprocesses(synthetic, tmp_path, caps
     assert main(["import", "victoria-park", str(synthetic), "--out", str(out), "--outlier-floor", "3"]) == 0
     assert "removed as outliers" in capsys.readouterr().out
     rec = read_recording(out)
-    assert rec.topics() == {"world": 1, "truth": 403, "control": 403, "scan": 4, "end": 1}
+    assert rec.topics() == {"world": 1, "truth": 5, "control": 5, "scan": 4, "end": 1}  # 403 steps, 4 scans
+    assert sum(steps_in(decode("truth", m.data)) for m in rec.by_topic("truth")) == 403
     assert rec.metadata["import"]["gps_outliers"] == 1 and rec.metadata["import"]["truth_heading"] is False
     world = decode("world", rec.by_topic("world")[0].data)
     assert world["name"] == "victoria_park" and world["encoder_offset"] == 0.76

@@ -583,8 +583,9 @@ def serve_source(
                     svc.scan = msg["scan"]
                 if topic == "end":
                     finished = True
-                t_sim = msg.get("t", t_sim)
-            if rate > 0 and isinstance(t_sim, float):
+                t_msg = messages.sim_time(msg)
+                t_sim = t_sim if t_msg is None else t_msg
+            if rate > 0 and t_sim is not None:
                 lag = start + t_sim / rate - time.monotonic()
                 if lag > 0:
                     time.sleep(lag)

@@ -65,6 +65,7 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common.config import VARIANTS, RunConfig, load_scenario
+from swarmslam.common.intervals import split_steps
 from swarmslam.common.models import wrap
 from swarmslam.common.topology import SMOOTHER_VARIANTS, smoother_alone
 from swarmslam.common.world import SHIPPED, World, bailey_map, load_world
@@ -408,13 +409,15 @@ class TraceCollector:
             self.truth_map = {int(i): p for i, p in zip(msg["ids"], msg["landmarks"], strict=True)}
             self.r_true = msg.get("r_true")
         elif topic == "truth":
-            if msg.get("valid") is not False:
-                self.truth[msg["step"]] = msg["pose"]
+            for m in split_steps(topic, msg):
+                if m.get("valid") is not False:
+                    self.truth[m["step"]] = m["pose"]
         elif topic == "pose":
-            self.est[msg["step"]] = msg["mean"]
-            if msg["scans"] > self.scans_posed:
-                self.scans_posed = msg["scans"]
-                self.scan_pose[msg["scans"] - 1] = (msg["mean"], msg["cov"])
+            for m in split_steps(topic, msg):
+                self.est[m["step"]] = m["mean"]
+                if m["scans"] > self.scans_posed:
+                    self.scans_posed = m["scans"]
+                    self.scan_pose[m["scans"] - 1] = (m["mean"], m["cov"])
         elif topic == "map":
             self.r[msg["scan"]] = msg["r"]
             for i, mu in zip(msg["ids"], msg["mean"], strict=True):

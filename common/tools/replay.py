@@ -32,7 +32,7 @@ import numpy as np
 from swarmslam.common import codec
 from swarmslam.common import provenance as common_provenance
 from swarmslam.common.config import RunConfig
-from swarmslam.common.messages import INPUT_TOPICS, RECOMPUTED_TOPICS, decode
+from swarmslam.common.messages import INPUT_TOPICS, RECOMPUTED_TOPICS, decode, sim_time
 from swarmslam.common.recording import (  # noqa: F401 - load_recording and SalvageWarning are re-exported
     NotMcapError,
     RecordedMessage,
@@ -130,8 +130,8 @@ def log_time_ns(msg: dict[str, Any], last_ns: int) -> int:
     That is the message's own ``t`` unless an earlier message was later (or it has no ``t``), so
     log times never decrease and log-time order is file order.
     """
-    t = msg.get("t")
-    return max(last_ns, int(round(t * 1e9))) if isinstance(t, float) else last_ns
+    t = sim_time(msg)
+    return max(last_ns, int(round(t * 1e9))) if t is not None else last_ns
 
 
 class OfflineRecorder:

@@ -26,6 +26,7 @@ import numpy as np
 
 from swarmslam.common.association import ML
 from swarmslam.common.config import RunConfig
+from swarmslam.common.intervals import split_steps
 from swarmslam.common.models import sensor_poses
 from swarmslam.common.node import InputError, Output
 from swarmslam.common.topology import smoother_alone
@@ -123,13 +124,13 @@ class EvaluatorNode:
             if self.with_smoother and self.smoother is None:
                 self.smoother = SmootherScorer(self.truth_map, self.truth_point, self.ml)
         elif topic == "truth":
-            valid = msg.get("valid")
-            self.truth_flagged = self.truth_flagged or valid is not None
-            pose = None if valid is False else msg["pose"]
-            if self.smoother is not None:
-                self.smoother.add_truth(msg["step"], pose)
-            if not self.alone:
-                self.truth[msg["step"]] = pose
+            self.truth_flagged = self.truth_flagged or msg.get("valid") is not None
+            for m in split_steps(topic, msg):
+                pose = None if m.get("valid") is False else m["pose"]
+                if self.smoother is not None:
+                    self.smoother.add_truth(m["step"], pose)
+                if not self.alone:
+                    self.truth[m["step"]] = pose
         elif topic.startswith("smoother_"):
             if self.smoother is None:
                 raise InputError(
@@ -138,7 +139,8 @@ class EvaluatorNode:
                 )
             self.smoother.add(topic, msg)
         elif topic == "pose":
-            self.poses[msg["step"]] = msg
+            for m in split_steps(topic, msg):
+                self.poses[m["step"]] = m
         elif topic == "map":
             self.maps[msg["scan"]] = msg
         elif topic == "scan":

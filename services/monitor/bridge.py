@@ -50,6 +50,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from swarmslam.common.intervals import STEP_TOPICS, split_steps
+
 log = logging.getLogger("swarmslam.monitor")
 
 APP_ID = "swarmslam"
@@ -457,9 +459,10 @@ class RerunBridge:
         if fn is None:
             return
         with self._lock:
-            if "t" in msg:
-                self.t = max(self.t, float(msg["t"]))
-            fn(self, msg)
+            for m in split_steps(topic, msg) if topic in STEP_TOPICS else (msg,):
+                if "t" in m:
+                    self.t = max(self.t, float(m["t"]))
+                fn(self, m)
 
     def _world(self, msg: dict[str, Any]) -> None:
         self.wheelbase = float(msg["wheelbase"])

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from swarmslam.common.intervals import STEP_TOPICS, split_steps
 from swarmslam.common.models import sensor_poses
 from swarmslam.services.monitor.bridge import covariance_ellipses, scan_rays
 
@@ -208,6 +209,11 @@ class SceneFollower:
         fn = self._handlers.get(topic)
         if fn is None:
             return []
+        if topic in STEP_TOPICS:  # one scan interval: its steps one by one
+            return [item for m in split_steps(topic, msg) for item in self._one(fn, m)]
+        return self._one(fn, msg)
+
+    def _one(self, fn: Any, msg: dict[str, Any]) -> list[Item]:
         t = _number(msg.get("t"))
         if t is not None:
             self.t = max(self.t, t)

@@ -1,8 +1,10 @@
 """Pose filter node: buffers controls, scans and map priors by number and runs the filter in order.
 
-Per control step it publishes ``pose``; at each scan, once the scan and the mapper's map prior for
-it are both in, it publishes ``particles`` (poses before resampling, log-weights, ancestors) and
-then the step's ``pose`` (docs/architecture.md, "The per-scan handshake", step 3).
+Controls come one scan interval per message (common/intervals.py); it predicts through them in one
+kernel call. At the scan, once the scan and the mapper's map prior for it are both in, it publishes
+``particles`` (poses before resampling, log-weights, ancestors) and then the interval's ``pose``,
+the estimate after each of its steps, the last one's after the scan (docs/architecture.md, "The
+per-scan handshake", step 3). An interval no scan follows (the run's last) gets its ``pose`` at once.
 
 Keyframes (common/runtime/resume.py): right after every K-th scan (``RunConfig.keyframe_every``) it also
 publishes ``keyframe/pose_filter``, its whole state at that point: the particles' poses (M, 3),
@@ -15,6 +17,7 @@ node gets those inputs again, every message after the ``inputs`` sequence number
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -22,11 +25,21 @@ import numpy as np
 from swarmslam.common import state as saved
 from swarmslam.common.association import ML, NEW, REJECTED, known_only
 from swarmslam.common.config import RunConfig
+from swarmslam.common.intervals import last_step, steps_in
 from swarmslam.common.messages import keyframe_topic
 from swarmslam.common.models import MOTION_MODELS, MotionModel
 from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
 from swarmslam.services.pose_filter.likelihood import ScanObservation
 from swarmslam.services.pose_filter.step import PoseFilter, ScanResult, pose_estimate
+
+
+@dataclass
+class _Interval:
+    """A scan interval's controls, predicted: the estimates of its steps so far, the scans done before it."""
+
+    control: dict[str, Any]
+    estimates: list[dict[str, Any]]
+    scans: int
 
 
 class PoseFilterNode:
@@ -41,7 +54,7 @@ class PoseFilterNode:
         self.scans: dict[int, dict[str, Any]] = {}
         self.priors: dict[int, dict[str, Any]] = {}
         self.next_step = 1
-        self.pending: dict[str, Any] | None = None  # control whose scan we wait for
+        self.pending: _Interval | None = None  # the controls whose scan we wait for
         self.done = False
         self.consumed: dict[str, int] = {}  # input topic -> seq of the last message the state includes
         self.sent: dict[str, int] = {}  # output topic -> messages produced
@@ -75,7 +88,7 @@ class PoseFilterNode:
                     msg.get("sensor_offset"),
                 )
         elif topic == "control":
-            _accept(self.controls, msg["step"], self.next_step, "control for step")
+            _accept(self.controls, msg["step"], self.next_step, "controls from step")
             self.controls[msg["step"]] = msg
         elif topic == "scan":
             _accept(self.scans, msg["scan"], self.pf.scans if self.pf else 0, "scan")
@@ -105,49 +118,57 @@ class PoseFilterNode:
                     out.append((keyframe_topic(self.name), self._keyframe(self.pending, sent_with(self.sent, out))))
                 self.pending = None
                 continue
-            run = self._control_run()
-            if not run:
+            c = self.controls.pop(self.next_step, None)
+            if c is None:
                 break
-            self.consumed["control"] = run[-1]["seq"]
-            self.next_step += len(run)
-            ests = pf.predict_steps(
-                np.array([c["u"] for c in run], dtype=np.float64),
-                np.array([c["dt"] for c in run], dtype=np.float64),
-                np.array([not c["scan_follows"] for c in run]),
-            )
-            for c, est in zip(run, ests, strict=True):
-                if est is None:
-                    self.pending = c  # the run's last: its estimate comes after the scan
-                else:
-                    out.append(self._pose(c, est))
+            self.consumed["control"] = c["seq"]
+            self.next_step = last_step(c) + 1
+            estimate = np.ones(steps_in(c), dtype=bool)
+            estimate[-1] = not c["scan_follows"]
+            ests = pf.predict_steps(c["u"], c["dt"], estimate)
+            if c["scan_follows"]:
+                self.pending = _Interval(c, ests[:-1], pf.scans)  # the last estimate comes after the scan
+            else:
+                out.append(self._pose(_Interval(c, ests, pf.scans), None))
         return out
 
-    def _control_run(self) -> list[dict[str, Any]]:
-        """The buffered controls from the next step on, up to the first gap, the first one a scan
-        follows, or the last of the run (removed from the buffer)."""
-        run: list[dict[str, Any]] = []
-        while (c := self.controls.pop(self.next_step + len(run), None)) is not None:
-            run.append(c)
-            if c["scan_follows"] or c["last"]:
-                break
-        return run
-
-    def _pose(self, c: dict[str, Any], est: dict[str, Any]) -> Output:
+    def _pose(self, run: _Interval, after_scan: dict[str, Any] | None) -> Output:
+        """The interval's ``pose`` message: the estimates of its steps, the last one's after the scan."""
+        c = run.control
         if c["last"]:
             self.done = True
         assert self.pf is not None
-        return ("pose", {"step": c["step"], "t": c["t"], **est, "scans": self.pf.scans, "last": c["last"]})
+        ests = run.estimates if after_scan is None else [*run.estimates, after_scan]
+        n = len(ests)
+        scans = np.full(n, run.scans, dtype=np.int64)
+        if after_scan is not None:
+            scans[-1] = self.pf.scans
+        return (
+            "pose",
+            {
+                "step": c["step"],
+                "t": c["t"],
+                "mean": np.array([e["mean"] for e in ests]),
+                "cov": np.array([e["cov"] for e in ests]),
+                "best": np.array([e["best"] for e in ests]),
+                "neff": np.array([e["neff"] for e in ests], dtype=np.float64),
+                "scans": scans,
+                "last": c["last"],
+            },
+        )
 
-    def _scan(self, c: dict[str, Any], scan: dict[str, Any], prior: dict[str, Any]) -> list[Output]:
+    def _scan(self, run: _Interval, scan: dict[str, Any], prior: dict[str, Any]) -> list[Output]:
         pf = self.pf
         assert pf is not None
         # inputs that passed every check on receipt but disagree with each other: the run is broken
-        if scan["step"] != c["step"]:
-            raise RuntimeError(f"scan {scan['scan']} is at step {scan['step']}, the control flagged step {c['step']}")
+        if scan["step"] != last_step(run.control):
+            raise RuntimeError(
+                f"scan {scan['scan']} is at step {scan['step']}, the controls flagged step {last_step(run.control)}"
+            )
         if prior["step"] != scan["step"]:
             raise RuntimeError(f"map prior {prior['scan']} is for step {prior['step']}, scan is at {scan['step']}")
         if self.cfg.filter.association == ML:
-            return self._ml_scan(c, scan, prior)
+            return self._ml_scan(run, scan, prior)
         rows = scan_rows(scan["ids"], prior["ids"])
         if rows is None:
             missing = sorted(set(prior["ids"].tolist()) - set(scan["ids"].tolist()))
@@ -156,10 +177,10 @@ class PoseFilterNode:
         res = pf.update(obs, n_new=len(scan["ids"]) - len(rows))
         return [
             ("particles", particles_message(scan, res, res.stats)),
-            self._pose(c, pose_estimate(res.poses, res.logw)),
+            self._pose(run, pose_estimate(res.poses, res.logw)),
         ]
 
-    def _ml_scan(self, c: dict[str, Any], scan: dict[str, Any], prior: dict[str, Any]) -> list[Output]:
+    def _ml_scan(self, run: _Interval, scan: dict[str, Any], prior: dict[str, Any]) -> list[Output]:
         """A scan with unknown association: each particle associates, then samples and weights."""
         pf = self.pf
         assert pf is not None
@@ -179,18 +200,18 @@ class PoseFilterNode:
             "rejected": int(np.sum(assoc[best] == REJECTED)),
         }
         particles = {**particles_message(scan, res, stats), "assoc": assoc}
-        return [("particles", particles), self._pose(c, pose_estimate(res.poses, res.logw))]
+        return [("particles", particles), self._pose(run, pose_estimate(res.poses, res.logw))]
 
     # -- keyframes ----------------------------------------------------------------------------
-    def _keyframe(self, c: dict[str, Any], sent: dict[str, int]) -> dict[str, Any]:
-        """The state right after the scan at control ``c`` (see the module docstring)."""
+    def _keyframe(self, run: _Interval, sent: dict[str, int]) -> dict[str, Any]:
+        """The state right after the scan that ends ``run`` (see the module docstring)."""
         pf = self.pf
         assert pf is not None
         return {
             "service": self.name,
             "scan": pf.scans - 1,
-            "step": c["step"],
-            "t": c["t"],
+            "step": last_step(run.control),
+            "t": float(run.control["t"][-1]),
             "inputs": dict(self.consumed),
             "sent": sent,
             "state": {

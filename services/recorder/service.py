@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from swarmslam.common import topology
+from swarmslam.common import messages, topology
 from swarmslam.common.bus import Bus
 from swarmslam.common.recording import RecordingWriter
 from swarmslam.common.runtime.resume import HISTORY_KEY, answer_history_request
@@ -55,8 +55,8 @@ def serve_recorder(bus: Bus, path: Path, metadata: dict[str, Any], expect: list[
         msg = svc.receive(topic, data)
         if msg is None:
             return
-        t = msg.get("t")
-        if isinstance(t, float):
+        t = messages.sim_time(msg)
+        if t is not None:
             t_ns = max(t_ns, int(round(t * 1e9)))
         if "scan" in msg and isinstance(msg["scan"], int) and not topic.startswith("status/"):
             svc.scan = max(svc.scan, msg["scan"])

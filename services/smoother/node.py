@@ -21,6 +21,7 @@ import numpy as np
 
 from swarmslam.common.association import ML, known_only
 from swarmslam.common.config import RunConfig
+from swarmslam.common.intervals import last_step
 from swarmslam.common.messages import SMOOTHER_CHUNK
 from swarmslam.common.models import MOTION_MODELS, MotionModel
 from swarmslam.common.node import InputError, Output
@@ -63,7 +64,7 @@ class SmootherNode:
         self.controls: dict[int, dict[str, Any]] = {}
         self.scans: dict[int, dict[str, Any]] = {}
         self.next_step = 1
-        self.pending: dict[str, Any] | None = None  # the control whose scan we wait for
+        self.pending: dict[str, Any] | None = None  # the controls whose scan we wait for
         self.end: dict[str, Any] | None = None
         self.scan_steps: list[tuple[int, float]] = []  # (step, t) of every scan done, for the path
         self.done = False
@@ -78,7 +79,7 @@ class SmootherNode:
                 self.sm = self._smoother(msg)
         elif topic == "control":
             if msg["step"] < self.next_step or msg["step"] in self.controls:
-                raise InputError(f"control for step {msg['step']} is a repeat (already processed or buffered)")
+                raise InputError(f"controls from step {msg['step']} are a repeat (already processed or buffered)")
             self.controls[msg["step"]] = msg
         elif topic == "scan":
             done = self.sm.scans if self.sm else 0
@@ -103,9 +104,9 @@ class SmootherNode:
                 if scan is None:
                     break
                 c = self.pending
-                if scan["step"] != c["step"]:
+                if scan["step"] != last_step(c):
                     raise RuntimeError(
-                        f"scan {scan['scan']} is at step {scan['step']}, the control flagged step {c['step']}"
+                        f"scan {scan['scan']} is at step {scan['step']}, the controls flagged step {last_step(c)}"
                     )
                 res = sm.update(scan["ids"], scan["z"])
                 self.scan_steps.append((scan["step"], scan["t"]))
@@ -126,8 +127,9 @@ class SmootherNode:
             c = self.controls.pop(self.next_step, None)
             if c is None:
                 break
-            sm.predict(c["u"], c["dt"])
-            self.next_step += 1
+            for u, dt in zip(c["u"], c["dt"], strict=True):
+                sm.predict(u, float(dt))
+            self.next_step = last_step(c) + 1
             if c["scan_follows"]:
                 self.pending = c
         e = self.end

@@ -24,6 +24,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from swarmslam.common.intervals import STEP_TOPICS, split_steps
 from swarmslam.common.models import sensor_poses
 from swarmslam.common.tools.export.feed import ExportResult, feed, prepare_output
 from swarmslam.common.tools.export.stream import read_metadata
@@ -81,6 +82,12 @@ class TumWriter:
             if self.auto and msg.get("truth_heading") is False:
                 self.heading = False
             return
+        if topic in STEP_TOPICS:
+            for m in split_steps(topic, msg):
+                self._step(topic, m)
+
+    def _step(self, topic: str, msg: dict[str, Any]) -> None:
+        """One control step's truth or pose estimate: a line of each file once both are in."""
         step = int(msg["step"])
         if topic == "truth":
             pose = np.asarray(msg["pose"], dtype=np.float64)

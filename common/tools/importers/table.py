@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common.config import FilterConfig, RunConfig, Scenario, make_filter_config
+from swarmslam.common.intervals import interval_stream
 from swarmslam.common.tools.importers.utias import TICKS_PER_S, interpolate_truth, stamped, to_ticks
 
 ROBOT_FILES = ("robot.yaml", "robot.yml", "robot.json")
@@ -178,19 +179,11 @@ class TableRun:
     stats: TableStats
 
     def messages(self) -> Iterator[Message]:
-        """(topic, payload) in publication order, as the simulator emits them; no ``seq`` yet."""
-        yield "world", self.world
-        n = len(self.dt)
-        scan_at = {int(s): k for k, s in enumerate(self.scan_step)}
-        for i in range(n):
-            step, t = i + 1, float(self.step_t[i])
-            k = scan_at.get(step)
-            yield "truth", {"step": step, "t": t, "pose": self.truth[i].copy(), "valid": bool(self.valid[i])}
-            control = {"step": step, "t": t, "dt": float(self.dt[i]), "u": self.u[i].copy()}
-            yield "control", {**control, "scan_follows": k is not None, "last": step == n}
-            if k is not None:
-                yield "scan", {"scan": k, "step": step, "t": t, "ids": self.scan_ids[k], "z": self.scan_z[k]}
-        yield "end", {"step": n, "scans": len(self.scan_step), "t": float(self.step_t[-1])}
+        """(topic, payload) in publication order, as the simulator emits them: the world, then per
+        scan interval its truth, controls and scan, and ``end`` after the last step; no ``seq`` yet."""
+        return interval_stream(
+            self.world, self.step_t, self.dt, self.u, self.truth, self.valid, self.scan_step, self.scan_ids, self.scan_z
+        )
 
 
 def build_run(

@@ -60,6 +60,7 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
+from swarmslam.common.intervals import interval_stream
 from swarmslam.common.messages import validate
 from swarmslam.common.models import wrap
 from swarmslam.common.node import Stamper
@@ -233,28 +234,10 @@ class ImportedRun:
 
     def messages(self) -> Iterator[Message]:
         """(topic, payload) in publication order, as the simulator emits them: the world, then per
-        step its truth, control and scan, and ``end`` after the last step; no ``seq`` yet."""
-        yield "world", self.world
-        n = len(self.dt)
-        scan_at = {int(s): k for k, s in enumerate(self.scan_step)}
-        for i in range(n):
-            step, t = i + 1, float(self.step_t[i])
-            k = scan_at.get(step)
-            yield "truth", {"step": step, "t": t, "pose": self.truth[i].copy(), "valid": bool(self.valid[i])}
-            yield (
-                "control",
-                {
-                    "step": step,
-                    "t": t,
-                    "dt": float(self.dt[i]),
-                    "u": self.u[i].copy(),
-                    "scan_follows": k is not None,
-                    "last": step == n,
-                },
-            )
-            if k is not None:
-                yield "scan", {"scan": k, "step": step, "t": t, "ids": self.scan_ids[k], "z": self.scan_z[k]}
-        yield "end", {"step": n, "scans": len(self.scan_step), "t": float(self.step_t[-1])}
+        scan interval its truth, controls and scan, and ``end`` after the last step; no ``seq`` yet."""
+        return interval_stream(
+            self.world, self.step_t, self.dt, self.u, self.truth, self.valid, self.scan_step, self.scan_ids, self.scan_z
+        )
 
 
 def world_name(dataset: str, robot: int) -> str:
