@@ -35,6 +35,7 @@ from typing import Any
 from swarmslam.common import messages, topology
 from swarmslam.common.bus import Bus
 from swarmslam.common.config import RunConfig
+from swarmslam.common.runtime import host_client
 
 log = logging.getLogger("swarmslam.launcher")
 
@@ -53,6 +54,8 @@ COMMANDS = {
 """The ``swarmslam`` subcommand that runs each consumer."""
 
 BEST_EFFORT_GRACE_S = 15.0
+# every service's environment: unbuffered output, single-threaded BLAS (two cores, five processes)
+SERVICE_ENV = {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def free_port() -> int:
@@ -137,7 +140,11 @@ class Launcher:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.zenoh = dict(zenoh or {})  # Zenoh config entries for the hub and every service (--zenoh)
         self.hub = Bus(cfg.run_id, "launcher", listen=[self.endpoint], mode="router", extra=self.zenoh)
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict[str, subprocess.Popen | host_client.HostedProcess] = {}
+        # forks the services (cli/service_host.py); started now, so that its imports overlap the rest
+        self.host: host_client.ServiceHost | None = None
+        if host_client.enabled():
+            self.host = host_client.ServiceHost(dict(os.environ, **SERVICE_ENV), self.out / "service_host.log")
         self.alive: dict[str, bool] = {}
         self.statuses: dict[str, dict[str, Any]] = {}
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
@@ -198,12 +205,17 @@ class Launcher:
             cmd += ["--zenoh", f"{k}={json.dumps(v)}"]
         logf = self.out / f"{name}.log"
         self.logs[name] = logf
-        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        env = dict(os.environ, **SERVICE_ENV)
         with open(logf, "ab" if append_log else "wb") as f:  # the child keeps its own copy of the descriptor
             if append_log:
                 f.write(f"\n---- launcher: restarting {name} with --resume ----\n".encode())
                 f.flush()
-            self.procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+            if not host_client.enabled():
+                self.procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+                return
+        if self.host is None:
+            self.host = host_client.ServiceHost(env, self.out / "service_host.log")
+        self.procs[name] = self.host.spawn(cmd[3:], logf, True, SERVICE_ENV)  # the kernels are compiled by now
 
     def _restart(self, name: str, reason: str) -> None:
         """Make sure ``name``'s process and liveliness token are gone, then start it with ``--resume``."""
@@ -380,6 +392,8 @@ class Launcher:
             if p.poll() is None:
                 p.kill()
                 p.wait()
+        if self.host is not None:
+            self.host.close()
         self.hub.close()
 
 
