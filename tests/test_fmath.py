@@ -92,3 +92,14 @@ def test_cholesky2_of_diagonal_and_singular():
     assert fm.cholesky2(np.zeros((2, 2))).tolist() == [[0.0, 0.0], [0.0, 0.0]]
     with pytest.raises(np.linalg.LinAlgError):
         fm.cholesky2(np.diag([1.0, -1.0]))
+
+
+def test_elementwise_functions_take_what_a_ufunc_takes():
+    """Scalars give NumPy scalars, lists and strided views work, arctan2 broadcasts; values as math's."""
+    assert type(fm.sin(2.0)) is np.float64 and fm.sin(2.0) == math.sin(2.0)
+    assert fm.cos([0.5, 1.5]).tolist() == [math.cos(0.5), math.cos(1.5)]
+    grid = RNG.normal(size=(4, 6))
+    view = grid[:, ::2]  # not contiguous
+    assert fm.exp(view).tolist() == [[math.exp(v) for v in row] for row in view.tolist()]
+    both = fm.arctan2(np.ones((3, 1)), np.arange(1.0, 5.0))
+    assert both.shape == (3, 4) and both[2].tolist() == [math.atan2(1.0, b) for b in (1.0, 2.0, 3.0, 4.0)]
