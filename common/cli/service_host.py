@@ -27,10 +27,13 @@ import os
 import select
 import signal
 import sys
+import time
 import traceback
 from typing import Any
 
 from swarmslam.common.runtime.host_client import GO, READY
+
+T0 = time.monotonic()  # the host's start, for its ready line
 
 POLL_S = 0.05
 PR_SET_PDEATHSIG = 1
@@ -136,6 +139,11 @@ def serve() -> int:
 
     kernels.warm_up()
     _say(READY)
+    now = time.time()
+    stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(now)) + f",{int(now % 1 * 1000):03d}"
+    print(
+        f"{stamp} service host ready: imports and kernels in {time.monotonic() - T0:.2f} s", file=sys.stderr, flush=True
+    )
     children: set[int] = set()
     while True:
         while b"\n" in buf:

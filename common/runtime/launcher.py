@@ -134,17 +134,23 @@ class Launcher:
         self.cfg = cfg
         self.out = out_dir
         self.out.mkdir(parents=True, exist_ok=True)
+        # forks the services (cli/service_host.py); started first, so that its imports overlap the
+        # rest of the launcher's start (the router session takes about 0.5 s)
+        self.host: host_client.ServiceHost | None = None
+        if host_client.enabled():
+            self.host = host_client.ServiceHost(dict(os.environ, **SERVICE_ENV), self.out / "service_host.log")
         self.config_file = self.out / "config.json"
         self.config_file.write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True))
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.zenoh = dict(zenoh or {})  # Zenoh config entries for the hub and every service (--zenoh)
-        self.hub = Bus(cfg.run_id, "launcher", listen=[self.endpoint], mode="router", extra=self.zenoh)
+        try:
+            self.hub = Bus(cfg.run_id, "launcher", listen=[self.endpoint], mode="router", extra=self.zenoh)
+        except BaseException:
+            if self.host is not None:
+                self.host.close()
+            raise
         self.procs: dict[str, subprocess.Popen | host_client.HostedProcess] = {}
-        # forks the services (cli/service_host.py); started now, so that its imports overlap the rest
-        self.host: host_client.ServiceHost | None = None
-        if host_client.enabled():
-            self.host = host_client.ServiceHost(dict(os.environ, **SERVICE_ENV), self.out / "service_host.log")
         self.alive: dict[str, bool] = {}
         self.statuses: dict[str, dict[str, Any]] = {}
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
