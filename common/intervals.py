@@ -4,13 +4,13 @@ Format 2 frames the 40 Hz streams by scan interval: one message holds every cont
 one after the previous message's last up to the step a scan follows (or the run's last step), its
 per-step fields stacked along a first axis of size T (docs/architecture.md, "Message format and
 encoding"). ``split_steps`` gives a message's steps back as one dict each, in format 1's shape, and
-``join_steps`` builds a message from such dicts; ``batch_stream`` turns a format-1 source (one
-message per step) into format 2. Pure: no I/O.
+``join_steps`` builds a message from such dicts; ``interval_stream`` frames an imported run.
+Pure: no I/O.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -81,38 +81,6 @@ def join_steps(topic: str, steps: list[dict[str, Any]]) -> dict[str, Any]:
             raise ValueError(f"{topic}: {flag!r} is set before the batch's last step")
         msg[flag] = bool(steps[-1][flag])
     return msg
-
-
-def batch_stream(stream: Iterable[tuple[str, dict[str, Any]]]) -> Iterator[tuple[str, dict[str, Any]]]:
-    """A format-1 source's ``(topic, message)`` pairs, one step per ``control`` and ``truth``, as
-    format 2's: each interval's truth and controls, joined, come when its last control (a scan
-    follows it, or it is the run's last) has come, before the messages that came after it.
-
-    Other topics pass through in order; those that came between an interval's steps (none, from
-    this project's sources) come after its joined messages.
-    """
-    held: dict[str, list[dict[str, Any]]] = {"truth": [], "control": []}
-    waiting: list[tuple[str, dict[str, Any]]] = []
-    for topic, msg in stream:
-        if topic in held:
-            held[topic].append(msg)
-            if topic == "control" and (msg["scan_follows"] or msg["last"]):
-                yield from _flush(held)
-                yield from waiting
-                waiting.clear()
-        elif held["control"] or held["truth"]:
-            waiting.append((topic, msg))
-        else:
-            yield topic, msg
-    yield from _flush(held)
-    yield from waiting
-
-
-def _flush(held: dict[str, list[dict[str, Any]]]) -> Iterator[tuple[str, dict[str, Any]]]:
-    for topic in ("truth", "control"):
-        if held[topic]:
-            yield topic, join_steps(topic, [{k: v for k, v in m.items() if k != "seq"} for m in held[topic]])
-            held[topic] = []
 
 
 def interval_stream(

@@ -8,7 +8,6 @@ import pytest
 from swarmslam.common import codec, messages
 from swarmslam.common.config import RunConfig
 from swarmslam.common.intervals import (
-    batch_stream,
     interval_stream,
     join_steps,
     last_step,
@@ -118,8 +117,9 @@ def test_the_simulator_frames_by_scan_interval() -> None:
     assert out[-1][1]["step"] == step - 1
 
 
-def test_batch_stream_turns_per_step_sources_into_intervals() -> None:
-    """A source of one message per step gives, batched, what the same run framed by interval gives."""
+def test_an_imported_run_is_framed_by_scan_interval() -> None:
+    """Truth, controls and scan per interval, a last interval after the last scan; split and joined
+    again, every interval gives its own bytes back."""
     run = dict(
         world={"name": "w"},
         step_t=np.arange(1, 8) * 0.5,
@@ -144,20 +144,8 @@ def test_batch_stream_turns_per_step_sources_into_intervals() -> None:
         "control",
         "end",
     ]
-    per_step = []
     for topic, msg in framed:
         if topic in ("truth", "control"):
-            per_step.extend((topic, m) for m in split_steps(topic, msg))
-        else:
-            per_step.append((topic, msg))
-    per_step.sort(
-        key=lambda tm: (
-            tm[1].get("step", 0) if tm[0] != "world" else -1,
-            ("truth", "control", "scan", "end").index(tm[0]) if tm[0] != "world" else 0,
-        )
-    )
-    again = list(batch_stream(per_step))
-    assert [t for t, _ in again] == [t for t, _ in framed]
-    for (_, a), (_, b) in zip(again, framed, strict=True):
-        assert codec.pack(a) == codec.pack(b)
+            assert codec.pack(join_steps(topic, split_steps(topic, msg))) == codec.pack(msg)
+    assert [m["step"] for t, m in framed if t == "control"] == [1, 3, 6]
     assert framed[-2][1]["last"] and not framed[-2][1]["scan_follows"] and framed[-2][1]["step"] == 6

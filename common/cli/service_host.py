@@ -31,6 +31,8 @@ import time
 import traceback
 from typing import Any
 
+import setproctitle
+
 from swarmslam.common.runtime.host_client import GO, READY
 
 T0 = time.monotonic()  # the host's start, for its ready line
@@ -68,13 +70,7 @@ def _child(request: dict[str, Any]) -> None:
         os.close(null)
         os.environ.update(request.get("env", {}))
         argv = [str(a) for a in request["argv"]]
-        title = " ".join([sys.executable, "-m", "swarmslam.common.cli.main", *argv])
-        try:
-            import setproctitle
-
-            setproctitle.setproctitle(title)
-        except ImportError:
-            pass
+        setproctitle.setproctitle(" ".join([sys.executable, "-m", "swarmslam.common.cli.main", *argv]))
         sys.argv = ["swarmslam", *argv]
         from swarmslam.common.cli.main import main
 

@@ -195,33 +195,21 @@ class Launcher:
         self._spawn(name, argv, append_log=False)
 
     def _spawn(self, name: str, argv: list[str], append_log: bool) -> None:
-        cmd = [
-            sys.executable,
-            "-m",
-            "swarmslam.common.cli.main",
-            *argv,
-            "--connect",
-            self.endpoint,
-            "--config",
-            str(self.config_file),
-            "--run",
-            self.cfg.run_id,
-        ]
+        args = [*argv, "--connect", self.endpoint, "--config", str(self.config_file), "--run", self.cfg.run_id]
         for k, v in self.zenoh.items():
-            cmd += ["--zenoh", f"{k}={json.dumps(v)}"]
+            args += ["--zenoh", f"{k}={json.dumps(v)}"]
         logf = self.out / f"{name}.log"
         self.logs[name] = logf
-        env = dict(os.environ, **SERVICE_ENV)
         with open(logf, "ab" if append_log else "wb") as f:  # the child keeps its own copy of the descriptor
             if append_log:
                 f.write(f"\n---- launcher: restarting {name} with --resume ----\n".encode())
                 f.flush()
-            if not host_client.enabled():
+            if self.host is None:  # SWARMSLAM_SERVICE_HOST=0: a process of its own
+                cmd = [sys.executable, "-m", "swarmslam.common.cli.main", *args]
+                env = dict(os.environ, **SERVICE_ENV)
                 self.procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
                 return
-        if self.host is None:
-            self.host = host_client.ServiceHost(env, self.out / "service_host.log")
-        self.procs[name] = self.host.spawn(cmd[3:], logf, True, SERVICE_ENV)  # the kernels are compiled by now
+        self.procs[name] = self.host.spawn(args, logf, True, SERVICE_ENV)  # the kernels are compiled by now
 
     def _restart(self, name: str, reason: str) -> None:
         """Make sure ``name``'s process and liveliness token are gone, then start it with ``--resume``."""

@@ -25,7 +25,7 @@ import numpy as np
 from swarmslam.common import state as saved
 from swarmslam.common.association import ML, NEW, REJECTED, known_only
 from swarmslam.common.config import RunConfig
-from swarmslam.common.intervals import last_step, steps_in
+from swarmslam.common.intervals import join_steps, last_step, steps_in
 from swarmslam.common.messages import keyframe_topic
 from swarmslam.common.models import MOTION_MODELS, MotionModel
 from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
@@ -139,23 +139,15 @@ class PoseFilterNode:
             self.done = True
         assert self.pf is not None
         ests = run.estimates if after_scan is None else [*run.estimates, after_scan]
-        n = len(ests)
-        scans = np.full(n, run.scans, dtype=np.int64)
+        scans = [run.scans] * len(ests)
         if after_scan is not None:
             scans[-1] = self.pf.scans
-        return (
-            "pose",
-            {
-                "step": c["step"],
-                "t": c["t"],
-                "mean": np.array([e["mean"] for e in ests]),
-                "cov": np.array([e["cov"] for e in ests]),
-                "best": np.array([e["best"] for e in ests]),
-                "neff": np.array([e["neff"] for e in ests], dtype=np.float64),
-                "scans": scans,
-                "last": c["last"],
-            },
-        )
+        steps = [
+            {"step": c["step"] + i, "t": float(c["t"][i]), **e, "scans": n, "last": False}
+            for i, (e, n) in enumerate(zip(ests, scans, strict=True))
+        ]
+        steps[-1]["last"] = c["last"]
+        return ("pose", join_steps("pose", steps))
 
     def _scan(self, run: _Interval, scan: dict[str, Any], prior: dict[str, Any]) -> list[Output]:
         pf = self.pf
