@@ -13,7 +13,8 @@ Each run's figures: the evaluator's RMS position error at the GPS antenna over t
 valid fix (``plain``), the same after the rigid 2-D fit of the whole estimated antenna path onto
 the GPS fixes (``fitted``: what remains once the frame's rotation and shift, fixed only by the start
 pose, are taken out), the final map's landmark count and the share of its landmarks within 1 m of
-another (the evaluator's ``duplicate_fraction``), and the wall time (2 shared cores: timings are
+another (the evaluator's ``duplicate_fraction``), the landmarks created and removed over the run
+(summed over the scans' best particles), and the wall time (2 shared cores: timings are
 indicative only). Per setting the median over seeds. Example (docs/results/victoria_park.md)::
 
     nice -n 10 python3 benchmarks/victoria_park_runs.py --duration 300 --seeds 1,2,3 --particles 20 \
@@ -131,6 +132,38 @@ def final_map(run_dir: Path) -> np.ndarray:
     return np.concatenate([c["mean"] for c in chunks]) if chunks else np.zeros((0, 2))
 
 
+def map_churn(run_dir: Path) -> dict[str, Any]:
+    """The best particle's landmark count per scan, and the landmarks it created and removed in all
+    (summed over the scans' best particles: the ``map`` messages' stats)."""
+    rec = read_recording(run_dir / RECORDING_NAME, topics=("map",))
+    t, count, new, removed = [], [], 0, 0
+    for m in rec.messages:
+        msg = decode(m.topic, m.data)
+        t.append(float(msg["t"]))
+        count.append(int(msg["stats"]["landmarks"]))
+        new += int(msg["stats"]["new"])
+        removed += int(msg["stats"]["removed"])
+    return {"t": t, "landmarks": count, "new": new, "removed": removed}
+
+
+def draw_churn(rows: list[dict[str, Any]], path: Path) -> None:
+    """The best particle's landmark count over time, one line per run."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(9, 4.5), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for row in rows:
+        ch = row["churn"]
+        label = f"{row['setting']}, {row['variant']}, seed {row['seed']}: {ch['new']} created, {ch['removed']} removed"
+        ax.plot(ch["t"], ch["landmarks"], lw=0.8, label=label)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("landmarks in the best particle's map")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+
+
 def draw(run_dir: Path, row: dict[str, Any], path: Path) -> None:
     """The estimated antenna path and the final map over the GPS fixes, and the error over time."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -177,6 +210,7 @@ def one(source: Path, scratch: Path, name: str, scen: dict, filt: dict, variant:
     summary = reprocess(rec, out, cfg)
     wall = time.perf_counter() - t0
     pe = path_errors(out)
+    churn = map_churn(out)
     return {
         "setting": name,
         "variant": variant,
@@ -188,6 +222,7 @@ def one(source: Path, scratch: Path, name: str, scen: dict, filt: dict, variant:
         "duplicate_fraction": summary.get("duplicate_fraction"),
         "wall_s": wall,
         "trace": {k: pe[k] for k in ("t", "gps", "error_m", "fitted_error_m")},
+        "churn": churn,
         "dir": str(out),
     }
 
@@ -203,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scratch", type=Path, default=Path("/tmp/vp-runs"), help="where recordings go")
     p.add_argument("--out", type=Path, default=None, help="write every run's figures (and error traces) as JSON")
     p.add_argument("--figure", type=Path, default=None, help="draw the first run's path, map and errors (PNG)")
+    p.add_argument("--churn-figure", type=Path, default=None, help="draw every run's landmark count over time (PNG)")
     args = p.parse_args(argv)
     warnings.filterwarnings("ignore", message=".*recorded with other versions")  # others commit meanwhile
     path = args.file or default_file()
@@ -226,7 +262,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"{name:>12s} {variant:>10s} m{args.particles:<4d} seed {seed:<3d} plain {r['plain_m']:7.2f} m  "
                     f"fitted {r['fitted_m']:6.2f} m  rotation {r['fit_rotation_deg']:6.2f}°  landmarks "
-                    f"{r['landmarks']}  duplicates {r['duplicate_fraction']:.3f}  wall {r['wall_s']:.0f} s",
+                    f"{r['landmarks']}  duplicates {r['duplicate_fraction']:.3f}  created {r['churn']['new']}  removed "
+                    f"{r['churn']['removed']}  wall {r['wall_s']:.0f} s",
                     flush=True,
                 )
     print("\nmedians over seeds")
@@ -243,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out.write_text(json.dumps(rows, indent=1))
     if args.figure and rows:
         draw(Path(rows[0]["dir"]), rows[0], args.figure)
+    if args.churn_figure and rows:
+        draw_churn(rows, args.churn_figure)
     return 0
 
 

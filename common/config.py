@@ -49,16 +49,27 @@ class Scenario:
     # sigma_v and sigma_steer_deg in the filter (see q_rate), applied only while a command is non-zero.
     sigma_displacement: float | None = None
     sigma_turn_deg: float | None = None
-    # Calibration of the commanded controls: the filter predicts with (speed_scale · u0, turn_scale · u1).
+    # Calibration of the commanded controls: the filter predicts with (speed_scale · u0, turn_scale · u1
+    # + steer_offset_deg), the offset a steering sensor's zero error (car models only).
     speed_scale: float = 1.0
     turn_scale: float = 1.0
+    steer_offset_deg: float = 0.0
     # Detections (simulator): each landmark in view is detected with this probability, and each scan
     # adds Poisson(clutter_rate) false detections, uniform over the sensor's field, with id -1.
     detection_probability: float = 1.0
     clutter_rate: float = 0.0
-    # The sensor's mount in the vehicle frame (m ahead, m left); the simulator observes from there.
+    # The sensor's mount in the vehicle frame (m ahead, m left, and its yaw in degrees left of the
+    # vehicle's heading); the simulator observes from there, the filters add the yaw to every bearing.
     sensor_ahead: float = 0.0
     sensor_left: float = 0.0
+    sensor_yaw_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.steer_offset_deg != 0.0 and self.motion_model not in ("bicycle", "ackermann"):
+            raise ValueError(
+                f"scenario {self.name!r}: steer_offset_deg is for the car models (bicycle, ackermann), "
+                f"not {self.motion_model!r}"
+            )
 
     def q_true(self) -> np.ndarray:
         """Control noise covariance of the simulator (V, steer)."""
@@ -129,6 +140,9 @@ class FilterConfig:
     evidence_hit: float = 1.0  # a landmark's existence evidence: + when associated (starts at one hit)
     evidence_miss: float = 2.0  # - when in the sensor's field and not associated; removed at <= 0
     evidence_view_margin_m: float = 1.0  # a miss counts only this far inside the field's edges
+    # ... and only within this range (None: the sensor's max range): a detector that rarely reports
+    # far landmarks gives no evidence against them there
+    evidence_range_m: float | None = None
     evidence_confirm: float = 2.0  # the final map holds the landmarks with at least this evidence
     prior_margin_m: float = 3.0  # the map prior holds landmarks within max range + this of each pose
     # ... widened for a landmark out of sight for Δt by this many drift σ (association_drift · √Δt), at
@@ -241,6 +255,8 @@ def make_filter_config(variant: str = "fastslam1", **overrides: Any) -> FilterCo
         raise ValueError(f"unknown association {fc.association!r}: use known or ml")
     if fc.association == "ml" and (fc.known_map or fc.evidence_hit <= 0 or fc.evidence_miss < 0):
         raise ValueError("association ml needs evidence_hit > 0, evidence_miss >= 0 and no known map")
+    if fc.evidence_range_m is not None and not fc.evidence_range_m > 0.0:
+        raise ValueError(f"evidence_range_m must be positive (or None: the sensor's range), not {fc.evidence_range_m}")
     if fc.adapt_r not in ("static", "anfis", "covmatch"):
         raise ValueError(f"unknown adapt_r {fc.adapt_r!r}: use static, anfis or covmatch")
     if fc.particles < 1 or fc.swarms < 1 or fc.swarms > fc.particles:

@@ -315,3 +315,33 @@ class MotionModel:
         if self.name == "ackermann":
             return ackermann_jacobians(pose, u0, u1, self.wheelbase, self.encoder_offset, dt)
         return unicycle_jacobians(pose, u0, u1, dt)
+
+
+def control_calibration(
+    speed_scale: float, turn_scale: float, steer_offset_deg: float = 0.0
+) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """The (scale, offset) a filter applies to each control, ``u · scale + offset``; None for the
+    identity, and offset None when zero (so an uncalibrated control keeps its exact bits)."""
+    if (speed_scale, turn_scale, steer_offset_deg) == (1.0, 1.0, 0.0):
+        return None
+    offset = None if steer_offset_deg == 0.0 else np.array([0.0, math.radians(steer_offset_deg)])
+    return np.array([speed_scale, turn_scale], dtype=np.float64), offset
+
+
+def calibrate_controls(us: np.ndarray, calibration: tuple[np.ndarray, np.ndarray | None] | None) -> np.ndarray:
+    """Controls (..., 2) through :func:`control_calibration`'s (scale, offset)."""
+    if calibration is None:
+        return us
+    scale, offset = calibration
+    out = us * scale
+    return out if offset is None else out + offset
+
+
+def rotate_bearings(scan: dict, yaw_deg: float) -> dict:
+    """A scan's observations in the vehicle's orientation, for a sensor mounted ``yaw_deg`` left of
+    the heading: every bearing plus the yaw, wrapped; the scan itself for no yaw."""
+    if yaw_deg == 0.0 or not len(scan["z"]):
+        return scan
+    z = np.array(scan["z"], dtype=np.float64, copy=True)
+    z[:, 1] = wrap(z[:, 1] + math.radians(yaw_deg))
+    return {**scan, "z": z}

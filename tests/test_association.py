@@ -255,3 +255,24 @@ def test_a_sensor_mounted_off_the_pose_is_modelled():
     s = run_offline(mounted)
     assert s["landmarks_matched"] == 9 and s["final_map_duplicates"] == 0
     assert s["rmse_position_m"] < 1.5 * at_pose["rmse_position_m"] + 0.2
+
+
+def _removed_total(cfg: RunConfig) -> int:
+    """Landmarks removed over an offline run, summed over the scans' best particles (map stats)."""
+    removed: list[int] = []
+    run_offline(cfg, sink=lambda svc, topic, msg: removed.append(msg["stats"]["removed"]) if topic == "map" else None)
+    return sum(removed)
+
+
+def test_misses_count_only_within_the_evidence_range():
+    """A detector that rarely reports far landmarks: with evidence_range_m the mapper counts misses
+    only that near, so fewer landmarks are removed, and none when nothing is that near."""
+    cfg = ml_config("fastslam1", scenario="bailey-clutter")
+
+    def within(metres: float | None) -> RunConfig:
+        return dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, evidence_range_m=metres))
+
+    everywhere, near, nowhere = (_removed_total(within(m)) for m in (None, 20.0, 0.5))
+    assert everywhere > near > nowhere == 0, (everywhere, near, nowhere)
+    with pytest.raises(ValueError, match="evidence_range_m"):
+        make_filter_config("fastslam1", association="ml", evidence_range_m=0.0)

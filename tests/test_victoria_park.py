@@ -231,3 +231,18 @@ def test_first_minute_of_the_real_file(victoria_park, tmp_path):
     assert summary["inputs_complete"] and summary["steps"] == 199 and summary["scans"] == 281
     # the first minute, laser point against GPS: the importer's frames and offsets agree with GPS
     assert summary["rmse_position_m"] < 4.0
+
+
+def test_the_whole_run_stays_with_gps(victoria_park, tmp_path):
+    """The whole 26 minutes with the importer's configuration (FastSLAM 1.0, ml association, the
+    calibrated preset, misses within 30 m), 20 particles, seed 1: within 5 m of GPS in RMS, no two
+    trees within 1 m (2.18 m and 276 trees measured; misses to 75 m gave 11.6 m and 109 trees)."""
+    out = tmp_path / "vp.mcap"
+    import_victoria_park(victoria_park, out)
+    cfg = recorded_config(read_recording(out, topics=()))
+    assert cfg.filter.evidence_range_m == 30.0 and cfg.scenario.sensor_yaw_deg == -1.0
+    cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, particles=20), keyframe_every=0)
+    summary = reprocess(out, tmp_path / "re", cfg, record=False)
+    assert summary["inputs_complete"] and summary["scans"] == 7248
+    assert summary["rmse_position_m"] < 5.0, summary["rmse_position_m"]
+    assert summary["final_map_labels"] > 200 and summary["duplicate_fraction"] < 0.05

@@ -188,6 +188,7 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
                 "evidence_hit",
                 "evidence_miss",
                 "evidence_view_margin_m",
+                "evidence_range_m",
                 "evidence_confirm",
                 "prior_margin_m",
                 "prior_drift_sigmas",

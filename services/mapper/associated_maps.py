@@ -125,10 +125,12 @@ class AssociatedMaps:
         max_range: float,
         fov_deg: float,
         view_margin: float,
+        fov_yaw_deg: float = 0.0,
     ) -> Applied:
         """Apply the pose filter's association ``assoc`` (M, n) for observations ``z`` (n, 2) seen from
         ``poses`` (M, 3): update associated landmarks, add new ones, count evidence, remove the
-        landmarks whose evidence fell to zero or below. Raises ValueError for a label the prior
+        landmarks whose evidence fell to zero or below. The sensor's field is centred ``fov_yaw_deg``
+        left of the poses' heading (its mount's yaw). Raises ValueError for a label the prior
         did not hold for that particle (the decision cannot be applied)."""
         m, n = assoc.shape
         if m != self.particles or n != len(z):
@@ -157,7 +159,11 @@ class AssociatedMaps:
         # misses: landmarks of the prior in the field of view and not associated
         seen = np.zeros(prior.labels.shape, dtype=bool)
         seen[rows, kcol] = True
-        view = in_view(poses, prior.mean, max_range, fov_deg, view_margin) & (prior.labels >= 0) & ~seen
+        facing = poses
+        if fov_yaw_deg != 0.0:
+            facing = np.array(poses, dtype=np.float64, copy=True)
+            facing[:, 2] += np.radians(fov_yaw_deg)
+        view = in_view(facing, prior.mean, max_range, fov_deg, view_margin) & (prior.labels >= 0) & ~seen
         mr, mk = np.nonzero(view)
         self.evidence[mr, prior.cols[mr, mk]] -= miss
         # new landmarks

@@ -25,7 +25,7 @@ from swarmslam.common import state as saved
 from swarmslam.common.association import ML, known_only
 from swarmslam.common.config import RunConfig
 from swarmslam.common.messages import MAP_CHUNK, keyframe_topic
-from swarmslam.common.models import gate_threshold, sensor_poses
+from swarmslam.common.models import gate_threshold, rotate_bearings, sensor_poses
 from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
 from swarmslam.services.mapper.adapt_r import make_adapter
 from swarmslam.services.mapper.associated_maps import AssociatedMaps, Prior
@@ -80,7 +80,8 @@ class MapperNode:
         elif topic == "scan":
             if msg["scan"] < self.k or msg["scan"] in self.scans:
                 raise InputError(f"scan {msg['scan']} is a repeat (already processed or buffered)")
-            self.scans[msg["scan"]] = known_only(msg) if self.cfg.filter.association != ML else msg
+            scan = known_only(msg) if self.cfg.filter.association != ML else msg
+            self.scans[msg["scan"]] = rotate_bearings(scan, self.cfg.scenario.sensor_yaw_deg)
         elif topic == "particles":
             m = msg["poses"].shape[0]
             if m != self.cfg.filter.particles:
@@ -196,8 +197,9 @@ class MapperNode:
                 t=float(scan["t"]),
                 hit=f.evidence_hit,
                 miss=f.evidence_miss,
-                max_range=sc.max_range,
+                max_range=sc.max_range if f.evidence_range_m is None else min(sc.max_range, f.evidence_range_m),
                 fov_deg=sc.fov_deg,
+                fov_yaw_deg=sc.sensor_yaw_deg,
                 view_margin=f.evidence_view_margin_m,
             )
         except ValueError as exc:

@@ -18,7 +18,16 @@ from swarmslam.common import fmath as fm
 from swarmslam.common import kernels as K
 from swarmslam.common.association import log_p0
 from swarmslam.common.config import FilterConfig, Scenario
-from swarmslam.common.models import MotionModel, gate_threshold, sensor_jacobian, sensor_poses, vehicle_poses, wrap
+from swarmslam.common.models import (
+    MotionModel,
+    calibrate_controls,
+    control_calibration,
+    gate_threshold,
+    sensor_jacobian,
+    sensor_poses,
+    vehicle_poses,
+    wrap,
+)
 from swarmslam.common.rng import POSE_PREDICT, POSE_RESAMPLE, POSE_SCAN, step_rng
 from swarmslam.services.pose_filter import weights as W
 from swarmslam.services.pose_filter.likelihood import ScanObservation, sample_gauss3
@@ -58,8 +67,7 @@ class PoseFilter:
         self.q_chol = fm.cholesky2(self.q)
         self.q_rate = scenario.q_rate()  # per unit time (unicycle odometry), else None: q per step
         self.q_rate_sqrt = None if self.q_rate is None else np.sqrt(self.q_rate)  # diagonal: its Cholesky factor
-        scale = (scenario.speed_scale, scenario.turn_scale)
-        self.u_scale = None if scale == (1.0, 1.0) else np.array(scale, dtype=np.float64)
+        self.u_cal = control_calibration(scenario.speed_scale, scenario.turn_scale, scenario.steer_offset_deg)
         self.gate = gate_threshold(fcfg.gate_probability)
         self.poses = np.tile(np.asarray(start_pose, dtype=np.float64), (m, 1))
         self.logw = np.full(m, -math.log(m))
@@ -141,13 +149,12 @@ class PoseFilter:
         FastSLAM 1.0 and the paper's PSO draw each particle's own control noise (Bailey's
         SWITCH_PREDICT_NOISE = 1); Gaussian-proposal samplers move the mean noise-free and
         accumulate the motion covariance Pv = Gv Pv Gvᵀ + Gu Q Guᵀ instead. The control is first
-        scaled by the scenario's calibration (speed_scale, turn_scale) when it has one.
+        calibrated as the scenario says (speed_scale, turn_scale, steer_offset_deg) when it does.
         """
         if not self.with_cov:
             self.predict_steps(np.array(u, dtype=np.float64)[None], np.array([dt], dtype=np.float64), np.zeros(1, bool))
             return
-        if self.u_scale is not None:
-            u = u * self.u_scale
+        u = calibrate_controls(u, self.u_cal)
         q, _ = self._control_noise(u, dt)
         self.poses, self.pv = K.predict_with_covariance(
             self.poses,
@@ -173,8 +180,7 @@ class PoseFilter:
                 out.append(self.estimate() if want else None)
             return out
         k = len(us)
-        if self.u_scale is not None:
-            us = us * self.u_scale
+        us = calibrate_controls(us, self.u_cal)
         chols = np.empty((k, 2, 2))
         for j in range(k):
             chols[j] = self._control_noise(us[j], float(dts[j]))[1]

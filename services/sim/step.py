@@ -175,7 +175,10 @@ class Simulator:
 
     def _scan(self, pose: np.ndarray, t: float) -> dict[str, Any]:
         st, sc, w = self.state, self.sc, self.world
-        pose = sensor_poses(pose, self.mount)  # the sensor sees from its mount
+        pose = sensor_poses(pose, self.mount)  # the sensor sees from its mount, facing its yaw
+        if sc.sensor_yaw_deg != 0.0:
+            pose = np.array(pose, dtype=np.float64, copy=True)
+            pose[2] += math.radians(sc.sensor_yaw_deg)
         idx = visible(pose, w.landmarks, sc.max_range, sc.fov_deg)
         lm = w.landmarks[idx]
         dx, dy = lm[:, 0] - pose[0], lm[:, 1] - pose[1]

@@ -27,7 +27,16 @@ import numpy as np
 from swarmslam.common import fmath as fm
 from swarmslam.common import kernels as K
 from swarmslam.common.config import FilterConfig, Scenario
-from swarmslam.common.models import MotionModel, inv2, inverse_observe, mahalanobis2, observe_jacobians, wrap
+from swarmslam.common.models import (
+    MotionModel,
+    calibrate_controls,
+    control_calibration,
+    inv2,
+    inverse_observe,
+    mahalanobis2,
+    observe_jacobians,
+    wrap,
+)
 
 ISAM2, BATCH = "isam2", "batch"
 FINALS = (ISAM2, BATCH)
@@ -154,8 +163,7 @@ class Smoother:
         self.motion = motion
         self.q = scenario.q_filter()
         self.q_rate = scenario.q_rate()
-        scale = (scenario.speed_scale, scenario.turn_scale)
-        self.u_scale = None if scale == (1.0, 1.0) else np.array(scale, dtype=np.float64)
+        self.u_cal = control_calibration(scenario.speed_scale, scenario.turn_scale, scenario.steer_offset_deg)
         self.r = scenario.r_filter()
         # GTSAM's bearing-range measurement is (bearing, range): R reordered
         r_br = np.array([[self.r[1, 1], self.r[1, 0]], [self.r[0, 1], self.r[0, 0]]])
@@ -216,8 +224,7 @@ class Smoother:
     def predict(self, u: np.ndarray, dt: float) -> None:
         """Integrate one control into the interval's odometry, with the pose filter's control noise:
         Q per step, or q_rate / dt while the command is non-zero (PoseFilter._control_noise)."""
-        if self.u_scale is not None:
-            u = u * self.u_scale
+        u = calibrate_controls(u, self.u_cal)
         if self.q_rate is None:
             q = self.q
         elif dt <= 0.0 or not np.any(u != 0.0):

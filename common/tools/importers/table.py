@@ -50,6 +50,8 @@ SCENARIO_KEYS = (
     "sigma_turn_deg",
     "speed_scale",
     "turn_scale",
+    "steer_offset_deg",
+    "sensor_yaw_deg",
 )
 REQUIRED_KEYS = ("motion_model", "max_range", "fov_deg", "sigma_r", "sigma_b_deg")
 OTHER_KEYS = ("name", "start_pose", "variant", "particles", "gate")

@@ -94,6 +94,7 @@ ENCODER_OFFSET = 0.76  # m, H: the encoder wheel left of the rear axle's centre
 SENSOR_OFFSET = (3.78, 0.50)  # m, (a ahead, b left) of the rear axle's centre: the laser, and the GPS antenna
 DEFAULT_HEADING_DISTANCE = 10.0  # m of GPS track for the start heading
 MOVING_SPEED = 0.05  # m/s: the encoder speed above which the car is moving (at rest it reads 0)
+EVIDENCE_RANGE = 30.0  # m: the detector reports 59-77 % of the mapped trees in view within it, 1-33 % beyond
 MAD_TO_SIGMA = 1.4826  # σ of a normal distribution per median absolute deviation
 
 
@@ -471,13 +472,22 @@ def build_run(
 
 
 def import_config(run: VictoriaParkRun, scenario: str = SCENARIO, gate_probability: float | None = None) -> RunConfig:
-    """The recording's configuration: FastSLAM 1.0 with unknown association (ml) on the ``scenario`` preset."""
+    """The recording's configuration: FastSLAM 1.0 with unknown association (ml) on the ``scenario``
+    preset, misses counted within EVIDENCE_RANGE only; should a reprocess pick PSO or an adapted R,
+    the corrected weighting and the innovation statistic (docs/results/victoria_park.md)."""
     return RunConfig(
         run_id="victoria-park",
         seed=1,
         world=run.world["name"],
         scenario=dataclasses.replace(load_scenario(scenario), loops=1),
-        filter=make_filter_config("fastslam1", association="ml", gate_probability=gate_probability),
+        filter=make_filter_config(
+            "fastslam1",
+            association="ml",
+            gate_probability=gate_probability,
+            evidence_range_m=EVIDENCE_RANGE,
+            weighting="corrected",  # for --variant pso and nf-pso: the paper's rule diverges here
+            r_statistic="innovation",  # for anfis and nf-pso: the paired one learns the detector's repeatability
+        ),
     )
 
 
