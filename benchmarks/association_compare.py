@@ -6,6 +6,7 @@ the paired comparison of the RMS position error, and for ml the association stat
 
     python3 benchmarks/association_compare.py --seeds 30 --particles 100 --out /tmp/assoc.json
     python3 benchmarks/association_compare.py --recording robot2.mcap --seeds 3 --out /tmp/r2.json
+    python3 benchmarks/association_compare.py --recording robot2.mcap --seeds 3 --set sigma_r=0.3 --out /tmp/r2.json
 """
 
 from __future__ import annotations
@@ -38,20 +39,40 @@ STATS = (
 )
 
 
+def parse_sets(items: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``FIELD=VALUE`` items (VALUE as JSON) -> (scenario overrides, filter overrides); a filter
+    field is prefixed ``filter.``."""
+    scenario: dict[str, Any] = {}
+    filt: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE")
+        v = json.loads(value)
+        if key.startswith("filter."):
+            filt[key[len("filter.") :]] = v
+        else:
+            scenario[key] = v
+    return scenario, filt
+
+
 def one(args: argparse.Namespace, seed: int, association: str) -> dict[str, Any]:
     """One run's summary with its wall time."""
     t0 = time.perf_counter()
+    scen, filt = parse_sets(args.set)
     if args.recording:
         rec = load_recording(args.recording)
         base = recorded_config(rec)
-        fc = dataclasses.replace(base.filter, particles=args.particles, association=association)
-        cfg = dataclasses.replace(base, seed=seed, filter=fc, keyframe_every=0)
+        fc = dataclasses.replace(base.filter, particles=args.particles, association=association, **filt)
+        cfg = dataclasses.replace(
+            base, seed=seed, scenario=dataclasses.replace(base.scenario, **scen), filter=fc, keyframe_every=0
+        )
         s = reprocess(rec, Path(args.scratch) / f"{association}-{seed}", cfg, record=False)
     else:
-        sc = load_scenario(args.scenario)
+        sc = dataclasses.replace(load_scenario(args.scenario), **scen)
         if args.loops:
             sc = dataclasses.replace(sc, loops=args.loops)
-        fc = make_filter_config(args.variant, particles=args.particles, association=association)
+        fc = make_filter_config(args.variant, particles=args.particles, association=association, **filt)
         s = run_offline(
             RunConfig(run_id="assoc", seed=seed, world=args.world, scenario=sc, filter=fc, keyframe_every=0)
         )
@@ -72,6 +93,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first-seed", type=int, default=1, help="first seed (default 1)")
     ap.add_argument("--scratch", default="/tmp/association_compare", help="folder for reprocess outputs")
     ap.add_argument("--out", type=Path, required=True, help="JSON file for every run's summary")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="change a scenario field, or a filter field prefixed filter. (VALUE as JSON; repeatable), both associations",
+    )
     args = ap.parse_args(argv)
     if not args.recording:
         args.world = args.world or str(bailey_map())
