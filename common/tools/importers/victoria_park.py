@@ -94,7 +94,7 @@ ENCODER_OFFSET = 0.76  # m, H: the encoder wheel left of the rear axle's centre
 SENSOR_OFFSET = (3.78, 0.50)  # m, (a ahead, b left) of the rear axle's centre: the laser, and the GPS antenna
 DEFAULT_HEADING_DISTANCE = 10.0  # m of GPS track for the start heading
 MOVING_SPEED = 0.05  # m/s: the encoder speed above which the car is moving (at rest it reads 0)
-EVIDENCE_RANGE = 30.0  # m: the detector reports 59-77 % of the mapped trees in view within it, 1-33 % beyond
+EVIDENCE_RANGE = 30.0  # m: the detector reports 61-80 % of the mapped trees in view within it, 2-32 % beyond
 MAD_TO_SIGMA = 1.4826  # σ of a normal distribution per median absolute deviation
 
 
