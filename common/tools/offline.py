@@ -23,7 +23,6 @@ from swarmslam.services.evaluator.node import EvaluatorNode
 from swarmslam.services.mapper.node import MapperNode
 from swarmslam.services.pose_filter.node import PoseFilterNode
 from swarmslam.services.sim.node import SimNode
-from swarmslam.services.smoother.node import SmootherNode
 
 Sink = Callable[[str, str, dict[str, Any]], None]  # (service, topic, stamped message)
 
@@ -76,6 +75,9 @@ def sim_source(cfg: RunConfig, world: World | None = None) -> Iterator[tuple[str
 def filter_nodes(cfg: RunConfig, smoother: bool = False) -> list[Any]:
     """The consuming nodes of one run, in delivery order: the filter's, with the smoother beside it
     (``smoother``), or the smoother alone for a smoother variant (``--variant isam2|batch``)."""
+    if smoother or smoother_alone(cfg.filter.variant):
+        # GTSAM takes about 0.17 s to import: only runs with the smoother pay it
+        from swarmslam.services.smoother.node import SmootherNode
     if smoother_alone(cfg.filter.variant):
         return [SmootherNode(cfg), EvaluatorNode(cfg)]
     if smoother:
