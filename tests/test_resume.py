@@ -304,3 +304,27 @@ def test_a_second_failure_of_the_same_service_stops_the_run(tmp_path):
     assert "mapper died" in text and "FAILED" in text, text
     s = json.loads((out / "summary.json").read_text())
     assert s["failed_services"] == ["mapper"] and len(s["restarts"]) == 1
+
+
+class _LateRecorderBus:
+    """A bus whose history query finds no recorder for the first ``late`` asks (a queryable not yet
+    routed to a session opened just now), then answers with ``parts``."""
+
+    def __init__(self, late: int, parts: list[bytes]) -> None:
+        self.late, self.parts, self.asked = late, parts, 0
+
+    def query(self, key: str, payload: bytes, timeout: float) -> list[bytes]:
+        self.asked += 1
+        return [] if self.asked <= self.late else self.parts
+
+
+def test_a_resumed_service_asks_again_until_the_recorder_answers(monkeypatch):
+    parts = encode_history(History("mapper", None, [], {}, "the recorder"))
+    bus = _LateRecorderBus(3, parts)
+    got = RecorderHistory(bus, "mapper", ("scan",), ("map",)).fetch()
+    assert bus.asked == 4 and got.service == "mapper" and got.messages == []
+    monkeypatch.setattr("swarmslam.common.runtime.resume.QUERY_WAIT_S", 0.2)
+    never = _LateRecorderBus(10**9, parts)
+    with pytest.raises(RuntimeError, match="no recorder answered"):
+        RecorderHistory(never, "mapper", ("scan",), ("map",)).fetch()
+    assert never.asked > 1

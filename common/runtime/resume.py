@@ -51,6 +51,8 @@ from swarmslam.common.recording import RecordedMessage, read_recording
 HISTORY_KEY = "recorder/history"  # the recorder's queryable, under swarmslam/<run>/
 REPLY_BATCH_BYTES = 4 * 1024 * 1024  # messages per reply part, so no reply nears the codec's 64 MiB limit
 QUERY_TIMEOUT_S = 60.0
+QUERY_WAIT_S = 5.0  # how long a resumed service asks again while no recorder answers
+QUERY_RETRY_S = 0.05
 
 
 @dataclass
@@ -195,9 +197,18 @@ class RecorderHistory:
     def fetch(self, after: dict[str, int] | None = None, topics: Iterable[str] | None = None) -> History:
         ins = self.inputs if topics is None else tuple(topics)
         req = history_request(self.service, ins, self.outputs, after)
-        parts = self.bus.query(HISTORY_KEY, req, timeout=QUERY_TIMEOUT_S)
+        # A session opened just now may not yet have the recorder's queryable routed to it: a query
+        # then ends at once with no reply. Ask again until one answers or the time is up.
+        deadline = time.monotonic() + QUERY_WAIT_S
+        while True:
+            parts = self.bus.query(HISTORY_KEY, req, timeout=QUERY_TIMEOUT_S)
+            if parts or time.monotonic() >= deadline:
+                break
+            time.sleep(QUERY_RETRY_S)
         if not parts:
-            raise RuntimeError("no recorder answered the history query: --resume needs the run's recorder")
+            raise RuntimeError(
+                f"no recorder answered the history query within {QUERY_WAIT_S:.0f} s: --resume needs the run's recorder"
+            )
         return decode_history(parts)
 
 
