@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from swarmslam.common import fmath as fm
+from swarmslam.common.models import rotate_bearings
 
 KNOWN, ML = "known", "ml"
 ASSOCIATIONS = (KNOWN, ML)
@@ -77,3 +78,10 @@ def known_only(scan: dict) -> dict:
         return scan
     keep = ids >= 0
     return {**scan, "ids": ids[keep], "z": scan["z"][keep]}
+
+
+def filter_scan(scan: dict, association: str, sensor_yaw_deg: float) -> dict:
+    """A scan as every filter service takes it (pose filter, mapper and smoother alike, so that
+    they work on the same numbers): without its unknown ids under known association, and with its
+    bearings turned into the vehicle's orientation for a sensor mounted with a yaw."""
+    return rotate_bearings(scan if association == ML else known_only(scan), sensor_yaw_deg)

@@ -13,11 +13,10 @@ import math
 import numpy as np
 import pytest
 
+from swarmslam.common import association
 from swarmslam.common.config import Scenario, load_scenario, make_filter_config
 from swarmslam.common.models import MotionModel, calibrate_controls, control_calibration, rotate_bearings
 from swarmslam.common.tools.offline import run_offline
-from swarmslam.services.mapper import node as mapper_node
-from swarmslam.services.pose_filter import node as pose_filter_node
 from swarmslam.services.pose_filter.step import PoseFilter
 from tests.test_association import EVIDENCE, R, ml_config, new_maps
 
@@ -71,8 +70,7 @@ def test_a_sensor_mounted_with_a_yaw_is_modelled(monkeypatch):
     s = run_offline(turned)
     assert s["landmarks_matched"] == 9 and s["final_map_duplicates"] == 0
     assert s["rmse_position_m"] == pytest.approx(ahead["rmse_position_m"], rel=0.01)
-    for mod in (pose_filter_node, mapper_node):
-        monkeypatch.setattr(mod, "rotate_bearings", lambda scan, yaw: scan)
+    monkeypatch.setattr(association, "rotate_bearings", lambda scan, yaw: scan)
     ignored = run_offline(turned)
     assert ignored["rmse_position_m"] > 3.0 * s["rmse_position_m"] + 1.0, (
         ignored["rmse_position_m"],

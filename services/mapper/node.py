@@ -22,10 +22,10 @@ import numpy as np
 
 from swarmslam.common import fmath as fm
 from swarmslam.common import state as saved
-from swarmslam.common.association import ML, known_only
+from swarmslam.common.association import ML, filter_scan
 from swarmslam.common.config import RunConfig
 from swarmslam.common.messages import MAP_CHUNK, keyframe_topic
-from swarmslam.common.models import gate_threshold, rotate_bearings, sensor_poses
+from swarmslam.common.models import gate_threshold, sensor_poses
 from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
 from swarmslam.services.mapper.adapt_r import make_adapter
 from swarmslam.services.mapper.associated_maps import AssociatedMaps, Prior
@@ -80,8 +80,7 @@ class MapperNode:
         elif topic == "scan":
             if msg["scan"] < self.k or msg["scan"] in self.scans:
                 raise InputError(f"scan {msg['scan']} is a repeat (already processed or buffered)")
-            scan = known_only(msg) if self.cfg.filter.association != ML else msg
-            self.scans[msg["scan"]] = rotate_bearings(scan, self.cfg.scenario.sensor_yaw_deg)
+            self.scans[msg["scan"]] = filter_scan(msg, self.cfg.filter.association, self.cfg.scenario.sensor_yaw_deg)
         elif topic == "particles":
             m = msg["poses"].shape[0]
             if m != self.cfg.filter.particles:

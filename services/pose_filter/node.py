@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common import state as saved
-from swarmslam.common.association import ML, NEW, REJECTED, known_only
+from swarmslam.common.association import ML, NEW, REJECTED, filter_scan
 from swarmslam.common.config import RunConfig
 from swarmslam.common.intervals import join_steps, last_step, steps_in
 from swarmslam.common.messages import keyframe_topic
-from swarmslam.common.models import MOTION_MODELS, MotionModel, rotate_bearings
+from swarmslam.common.models import MOTION_MODELS, MotionModel
 from swarmslam.common.node import InputError, Output, count_outputs, resumed_counts, sent_with
 from swarmslam.services.pose_filter.likelihood import ScanObservation
 from swarmslam.services.pose_filter.step import PoseFilter, ScanResult, pose_estimate
@@ -92,8 +92,7 @@ class PoseFilterNode:
             self.controls[msg["step"]] = msg
         elif topic == "scan":
             _accept(self.scans, msg["scan"], self.pf.scans if self.pf else 0, "scan")
-            scan = known_only(msg) if self.cfg.filter.association != ML else msg
-            self.scans[msg["scan"]] = rotate_bearings(scan, self.cfg.scenario.sensor_yaw_deg)
+            self.scans[msg["scan"]] = filter_scan(msg, self.cfg.filter.association, self.cfg.scenario.sensor_yaw_deg)
         elif topic == "map_prior":
             m = msg["mean"].shape[0]
             if m != self.cfg.filter.particles:

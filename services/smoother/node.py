@@ -19,11 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from swarmslam.common.association import ML, known_only
+from swarmslam.common.association import ML, filter_scan
 from swarmslam.common.config import RunConfig
 from swarmslam.common.intervals import last_step
 from swarmslam.common.messages import SMOOTHER_CHUNK
-from swarmslam.common.models import MOTION_MODELS, MotionModel, rotate_bearings
+from swarmslam.common.models import MOTION_MODELS, MotionModel
 from swarmslam.common.node import InputError, Output
 from swarmslam.common.topology import SMOOTHER_VARIANTS
 from swarmslam.services.smoother.step import BATCH, HUBER_K, Smoother
@@ -85,9 +85,7 @@ class SmootherNode:
             done = self.sm.scans if self.sm else 0
             if msg["scan"] < done or msg["scan"] in self.scans:
                 raise InputError(f"scan {msg['scan']} is a repeat (already processed or buffered)")
-            self.scans[msg["scan"]] = rotate_bearings(
-                msg if self.ml else known_only(msg), self.cfg.scenario.sensor_yaw_deg
-            )
+            self.scans[msg["scan"]] = filter_scan(msg, self.cfg.filter.association, self.cfg.scenario.sensor_yaw_deg)
         elif topic == "end":
             self.end = msg
         return self._advance()
