@@ -137,6 +137,10 @@ class FilterConfig:
     # how far the vehicle's frame drifts from a landmark's while it is out of sight, m/√s: a landmark
     # last seen Δt ago is associated with Σ + drift² Δt I (a loop closure), not weighted with it
     association_drift: float = 0.3
+    # ... and a landmark found again keeps that widening (its age frozen) until an association passes
+    # the gate without it: at a loop closure FastSLAM 1.0's particles reach the old landmarks over
+    # several scans, not at the first association (off for Victoria Park: docs/results/association.md)
+    association_hold_drift: bool = True
     evidence_hit: float = 1.0  # a landmark's existence evidence: + when associated (starts at one hit)
     evidence_miss: float = 2.0  # - when in the sensor's field and not associated; removed at <= 0
     evidence_view_margin_m: float = 1.0  # a miss counts only this far inside the field's edges

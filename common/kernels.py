@@ -518,17 +518,43 @@ def warm_up() -> None:
 
 
 @njit(cache=True)
+def _pair_d2(pose: np.ndarray, zj: np.ndarray, lm: np.ndarray, c: np.ndarray, r: np.ndarray, p: np.ndarray):
+    """Squared Mahalanobis distance and det S of one (observation, landmark) pair, with S =
+    Hf Σ Hfᵀ + R + Hv Pv Hvᵀ (the pose uncertainty ``p`` (3, 3) the particle does not carry)."""
+    t = _innovation(pose, zj, lm, c, r)
+    s00, s01, s10, s11 = t[10], t[11], t[12], t[13]
+    # pose part Hv Pv Hvᵀ, Hv = [[-dx/d, -dy/d, 0], [dy/d², -dx/d², -1]] = [[-h00, -h01, 0], [-h10, -h11, -1]]
+    a0 = -t[2]
+    a1 = -t[3]
+    b0 = -t[4]
+    b1 = -t[5]
+    q0 = a0 * p[0, 0] + a1 * p[1, 0]
+    q1 = a0 * p[0, 1] + a1 * p[1, 1]
+    q2 = a0 * p[0, 2] + a1 * p[1, 2]
+    w0 = b0 * p[0, 0] + b1 * p[1, 0] - p[2, 0]
+    w1 = b0 * p[0, 1] + b1 * p[1, 1] - p[2, 1]
+    w2 = b0 * p[0, 2] + b1 * p[1, 2] - p[2, 2]
+    s00 += q0 * a0 + q1 * a1
+    s01 += q0 * b0 + q1 * b1 - q2
+    s10 += w0 * a0 + w1 * a1
+    s11 += w0 * b0 + w1 * b1 - w2
+    d2, det, _, _, _, _ = _mahalanobis(t[0], t[1], s00, s01, s10, s11)
+    return d2, det
+
+
+@njit(cache=True)
 def associate(
     poses: np.ndarray,
     z: np.ndarray,
     mean: np.ndarray,
     cov: np.ndarray,
+    cov_map: np.ndarray,
     valid: np.ndarray,
     r: np.ndarray,
     pv: np.ndarray,
     assoc_d2: float,
     new_d2: float,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Maximum-likelihood association with mutual exclusion, per particle.
 
     For particle i at ``poses[i]``, observation j (``z`` (n, 2)) and prior landmark c (``mean``
@@ -542,11 +568,14 @@ def associate(
     no candidate and its squared Mahalanobis distance to every landmark exceeds ``new_d2``; -2
     (rejected) where it has no candidate but is within ``new_d2`` of one (ambiguous: neither
     evidence for that landmark nor a new one), or all its candidates were taken by better pairs;
-    and the chosen pair's log-likelihood (M, n), -inf where none.
+    the chosen pair's log-likelihood (M, n), -inf where none; and ``agreed`` (M, n): whether the
+    chosen pair is also within ``assoc_d2`` with the landmark covariance ``cov_map`` (``cov``
+    without the widening for a landmark long out of sight), i.e. the frames agree again.
     """
     m, k, n = mean.shape[0], mean.shape[1], z.shape[0]
     col = np.full((m, n), -1, dtype=np.int64)
     best = np.full((m, n), -np.inf)
+    agreed = np.zeros((m, n), dtype=np.bool_)
     ll = np.empty((n, k))
     for i in range(m):
         pose = poses[i]
@@ -558,24 +587,7 @@ def associate(
                 if not valid[i, c]:
                     ll[j, c] = -np.inf
                     continue
-                t = _innovation(pose, z[j], mean[i, c], cov[i, c], r)
-                s00, s01, s10, s11 = t[10], t[11], t[12], t[13]
-                # pose part Hv Pv Hvᵀ, Hv = [[-dx/d, -dy/d, 0], [dy/d², -dx/d², -1]] = [[-h00, -h01, 0], [-h10, -h11, -1]]
-                a0 = -t[2]
-                a1 = -t[3]
-                b0 = -t[4]
-                b1 = -t[5]
-                q0 = a0 * p[0, 0] + a1 * p[1, 0]
-                q1 = a0 * p[0, 1] + a1 * p[1, 1]
-                q2 = a0 * p[0, 2] + a1 * p[1, 2]
-                w0 = b0 * p[0, 0] + b1 * p[1, 0] - p[2, 0]
-                w1 = b0 * p[0, 1] + b1 * p[1, 1] - p[2, 1]
-                w2 = b0 * p[0, 2] + b1 * p[1, 2] - p[2, 2]
-                s00 += q0 * a0 + q1 * a1
-                s01 += q0 * b0 + q1 * b1 - q2
-                s10 += w0 * a0 + w1 * a1
-                s11 += w0 * b0 + w1 * b1 - w2
-                d2, det, _, _, _, _ = _mahalanobis(t[0], t[1], s00, s01, s10, s11)
+                d2, det = _pair_d2(pose, z[j], mean[i, c], cov[i, c], r, p)
                 if not det > 0.0:
                     ll[j, c] = -np.inf
                     continue
@@ -607,10 +619,12 @@ def associate(
             best[i, bj] = top
             taken_obs[bj] = True
             taken_lm[bc] = True
+            d2, det = _pair_d2(pose, z[bj], mean[i, bc], cov_map[i, bc], r, p)
+            agreed[i, bj] = det > 0.0 and d2 <= assoc_d2
         for j in range(n):
             if col[i, j] < 0 and (any_cand[j] or near[j]):
                 col[i, j] = -2
-    return col, best
+    return col, best, agreed
 
 
 @njit(cache=True)

@@ -86,8 +86,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "resampled": B,
         "neff": F,
         "stats": D,
-        # ml association: per particle and observation, the landmark's label, -1 new, -2 rejected
+        # ml association: per particle and observation, the landmark's label, -1 new, -2 rejected;
+        # and whether the pair passed the gate without the drift widening (the landmark's age restarts)
         "assoc?": A("i8", "M", "n"),
+        "agreed?": A("?", "M", "n"),
     },
     # per control step of the interval: weighted mean, covariance, best particle, Neff, scans done
     "pose": {

@@ -37,7 +37,8 @@ def run_associate(poses, z, means, covs=None, valid=None, pv=None):
     covs = np.broadcast_to(0.01 * np.eye(2), (m, k, 2, 2)).copy() if covs is None else covs
     valid = np.ones((m, k), dtype=bool) if valid is None else valid
     pv = np.zeros((m, 3, 3)) if pv is None else pv
-    return K.associate(poses, z, means, covs, valid, R, pv, GATE, NEW_D2)
+    col, ll, _ = K.associate(poses, z, means, covs, covs, valid, R, pv, GATE, NEW_D2)
+    return col, ll
 
 
 def test_two_close_landmarks_are_told_apart_by_each_particles_pose():
@@ -128,6 +129,44 @@ def test_the_prior_widens_for_landmarks_out_of_sight_for_long():
     assert (wide.labels >= 0).sum(axis=1).tolist() == [2, 2] and wide.cols.tolist() == [[0, 1], [0, 1]]
     # the cap: 33 + min(0.9 · 10, 7.2) = 40.2 m holds the nearer one only
     assert (maps.prior(far, 33.0, t=100.0, grow=0.9, cap=7.2).labels >= 0).sum(axis=1).tolist() == [1, 1]
+
+
+def test_an_association_through_the_drift_widening_does_not_restart_the_landmarks_age():
+    # at a loop closure the first association, accepted only through the drift widening, leaves
+    # the particles metres off the old landmark: its age must not restart, or the next scan's
+    # narrow gate makes the same landmark a new one
+    lm = np.array([[[10.0, 0.0]], [[10.0, 0.0]]])
+    raw = np.broadcast_to(0.01 * np.eye(2), (2, 1, 2, 2)).copy()
+    wide = raw + 9.0 * np.eye(2)  # 3 m of drift σ
+    poses = np.array([[-3.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # particle 0 is 3 m behind
+    z = measure(np.zeros(3), np.array([[10.05, 0.0]]))
+    col, _, agreed = K.associate(poses, z, lm, wide, raw, np.ones((2, 1), bool), R, np.zeros((2, 3, 3)), GATE, NEW_D2)
+    assert col.tolist() == [[0], [0]] and agreed.tolist() == [[False], [True]]
+
+    # the mapper restarts the age where the pose filter said the frames agree; elsewhere the age
+    # stays what it was at the previous scan (t = 40, an empty scan: 40 s since t = 0)
+    def aged_maps() -> AssociatedMaps:
+        maps = new_maps()
+        empty = maps.prior(np.zeros((2, 3)), 33.0)
+        maps.apply(
+            empty, np.zeros((2, 0), np.int64), np.zeros((2, 3)), np.zeros((0, 2)), R, 1, **{**EVIDENCE, "t": 40.0}
+        )
+        return maps
+
+    maps = aged_maps()
+    labels = maps.labels.copy()
+    prior = maps.prior(np.zeros((2, 3)), 33.0)
+    maps.apply(prior, labels[:, :1].copy(), poses, z, R, 2, **{**EVIDENCE, "t": 50.0}, agreed=agreed)
+    col0 = [int(np.flatnonzero(maps.labels[i] == labels[i, 0])[0]) for i in range(2)]
+    assert 50.0 - maps.seen[0, col0[0]] == 40.0 and maps.seen[1, col0[1]] == 50.0
+    assert maps.evidence[:, col0].diagonal().tolist() == [1.5, 1.5]  # the hit counts either way
+    restored = AssociatedMaps(2)
+    restored.load(**maps.state())
+    assert restored.last_t == 50.0 and np.array_equal(restored.seen, maps.seen)
+    # without the flags (a recording made before them) every associated landmark restarts
+    maps = aged_maps()
+    maps.apply(maps.prior(np.zeros((2, 3)), 33.0), labels[:, :1].copy(), poses, z, R, 2, **{**EVIDENCE, "t": 50.0})
+    assert [maps.seen[i, int(np.flatnonzero(maps.labels[i] == labels[i, 0])[0])] for i in range(2)] == [50.0, 50.0]
 
 
 def test_the_mapper_applies_exactly_the_published_association():

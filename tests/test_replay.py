@@ -327,6 +327,26 @@ def test_config_from_args_takes_a_base(cfg: RunConfig) -> None:
     assert config_from_args(p.parse_args(["--particles", "8"]), base=stat).filter.r_statistic == "innovation"
 
 
+def test_a_run_option_keeps_every_filter_field_it_does_not_name(cfg: RunConfig) -> None:
+    # a recording's configuration (an importer's, say) may set any filter field: reprocessing it
+    # with --particles or --variant must change only what the option names
+    p = argparse.ArgumentParser()
+    add_run_options(p)
+    f = cfg.filter
+    changed = {
+        "window": f.window + 7,
+        "r_floor_sigma": 0.123,
+        "resample_fraction": 0.25,
+        "association_hold_drift": not f.association_hold_drift,
+        "evidence_range_m": 30.0,
+        "association_drift": 0.02,
+    }
+    base = dataclasses.replace(cfg, filter=dataclasses.replace(f, **changed))
+    for argv in (["--particles", "8"], ["--variant", "fastslam2"], ["--association", "ml"]):
+        fc = config_from_args(p.parse_args(argv), base=base).filter
+        assert {k: getattr(fc, k) for k in changed} == changed, argv
+
+
 def test_every_option_has_help() -> None:
     parser = cli.build_parser()
     [sub] = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]

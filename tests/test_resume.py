@@ -48,6 +48,9 @@ NODES = {"pose_filter": PoseFilterNode, "mapper": MapperNode}
 
 
 def config(variant: str = "fastslam1", keyframe_every: int = 20, **kw) -> RunConfig:
+    """A short run of ``variant``; ``fastslam1-ml``: FastSLAM 1.0 with unknown association."""
+    if variant.endswith("-ml"):
+        variant, kw = variant[: -len("-ml")], {**kw, "association": "ml"}
     return dataclasses.replace(short_config("small", variant, particles=6, seed=4, **kw), keyframe_every=keyframe_every)
 
 
@@ -55,7 +58,7 @@ def config(variant: str = "fastslam1", keyframe_every: int = 20, **kw) -> RunCon
 def recordings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Offline recordings of one lap of the small world (217 scans), keyframes every 20 scans."""
     out = {}
-    for variant in ("fastslam1", "fastslam2", "nf-pso"):
+    for variant in ("fastslam1", "fastslam2", "nf-pso", "fastslam1-ml"):
         out[variant] = record_offline_run(config(variant), tmp_path_factory.mktemp(variant))
     return out
 
@@ -82,7 +85,7 @@ def assert_continues(rec, service: str, outs: list, recorded: dict[str, int]) ->
         assert new == orig, f"{service} {t}: {len(new)} resumed vs {len(orig)} original messages"
 
 
-@pytest.mark.parametrize("variant", ["fastslam1", "fastslam2", "nf-pso"])
+@pytest.mark.parametrize("variant", ["fastslam1", "fastslam2", "nf-pso", "fastslam1-ml"])
 @pytest.mark.parametrize("service", ["pose_filter", "mapper"])
 def test_node_restored_from_a_keyframe_continues_byte_for_byte(recordings, variant, service):
     rec = read_recording(recordings[variant])

@@ -138,6 +138,10 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+VARIANT_FIELDS = ("variant", "sampler", "adapt_r")
+"""The filter fields a named variant sets (``config.make_filter_config``); a run option keeps the others."""
+
+
 def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
     """Build the RunConfig from a base and the explicit options on top.
 
@@ -169,32 +173,8 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
         "association": getattr(args, "association", None),
     }
     if args.variant or any(v is not None for v in overrides.values()):
-        keep = {
-            k: getattr(fc, k)
-            for k in (
-                "particles",
-                "weighting",
-                "swarms",
-                "pso_max_iter",
-                "pso_threshold_quantile",
-                "r_statistic",
-                "known_map",
-                "gate_probability",
-                "association",
-                "association_probability",
-                "new_landmark_probability",
-                "association_pose_spread",
-                "association_drift",
-                "evidence_hit",
-                "evidence_miss",
-                "evidence_view_margin_m",
-                "evidence_range_m",
-                "evidence_confirm",
-                "prior_margin_m",
-                "prior_drift_sigmas",
-                "prior_drift_max_m",
-            )
-        }
+        # every field of the base but those a variant defines: the options change only what they name
+        keep = {f.name: getattr(fc, f.name) for f in dataclasses.fields(fc) if f.name not in VARIANT_FIELDS}
         variant = args.variant or fc.variant
         if not args.variant:  # keep the base's sampler and R rule unless a new variant is named
             keep.update(sampler=fc.sampler, adapt_r=fc.adapt_r)

@@ -28,7 +28,7 @@ class Prior:
     labels: np.ndarray
     mean: np.ndarray
     cov: np.ndarray
-    seen: np.ndarray  # (M, K) sim time each landmark was last associated (or created)
+    seen: np.ndarray  # (M, K) sim time each landmark was last associated in agreement (or created)
 
 
 @dataclass
@@ -58,6 +58,7 @@ class AssociatedMaps:
         self.covs = np.zeros((particles, capacity, 2, 2))
         self.evidence = np.zeros((particles, capacity))
         self.seen = np.zeros((particles, capacity))
+        self.last_t: float | None = None  # the sim time of the last scan applied
 
     @property
     def capacity(self) -> int:
@@ -126,12 +127,18 @@ class AssociatedMaps:
         fov_deg: float,
         view_margin: float,
         fov_yaw_deg: float = 0.0,
+        agreed: np.ndarray | None = None,
     ) -> Applied:
         """Apply the pose filter's association ``assoc`` (M, n) for observations ``z`` (n, 2) seen from
         ``poses`` (M, 3): update associated landmarks, add new ones, count evidence, remove the
         landmarks whose evidence fell to zero or below. The sensor's field is centred ``fov_yaw_deg``
-        left of the poses' heading (its mount's yaw). Raises ValueError for a label the prior
-        did not hold for that particle (the decision cannot be applied)."""
+        left of the poses' heading (its mount's yaw). An associated landmark counts as seen at ``t``
+        (its drift widening starts again) where ``agreed`` (M, n) says the pair passed the gate
+        without the widening (None: every pair); elsewhere its age stays what it was at the last
+        scan: a landmark found again after a loop keeps its wide gate until the particles agree
+        with it, and one in view keeps its narrow one. Raises
+        ValueError for a label the prior did not hold for that particle (the decision cannot be
+        applied)."""
         m, n = assoc.shape
         if m != self.particles or n != len(z):
             raise ValueError(f"association is {assoc.shape}, expected ({self.particles}, {len(z)})")
@@ -155,7 +162,11 @@ class AssociatedMaps:
             self.means, self.covs, rows, cols, c(poses, dtype=np.float64), c(z, dtype=np.float64), obs, c(r)
         )
         self.evidence[rows, cols] += hit
-        self.seen[rows, cols] = t
+        fresh = np.ones(len(rows), dtype=bool) if agreed is None else agreed[rows, obs]
+        self.seen[rows[fresh], cols[fresh]] = t
+        if self.last_t is not None and not fresh.all():
+            self.seen[rows[~fresh], cols[~fresh]] += t - self.last_t
+        self.last_t = t
         # misses: landmarks of the prior in the field of view and not associated
         seen = np.zeros(prior.labels.shape, dtype=bool)
         seen[rows, kcol] = True
@@ -230,10 +241,17 @@ class AssociatedMaps:
             "covs": self.covs.copy(),
             "evidence": self.evidence.copy(),
             "seen": self.seen.copy(),
+            "last_t": self.last_t,
         }
 
     def load(
-        self, labels: np.ndarray, means: np.ndarray, covs: np.ndarray, evidence: np.ndarray, seen: np.ndarray
+        self,
+        labels: np.ndarray,
+        means: np.ndarray,
+        covs: np.ndarray,
+        evidence: np.ndarray,
+        seen: np.ndarray,
+        last_t: float | None = None,
     ) -> None:
         self.labels, self.means, self.covs = labels.copy(), means.copy(), covs.copy()
-        self.evidence, self.seen = evidence.copy(), seen.copy()
+        self.evidence, self.seen, self.last_t = evidence.copy(), seen.copy(), last_t

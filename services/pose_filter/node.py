@@ -182,7 +182,7 @@ class PoseFilterNode:
             )
         seen = prior.get("seen")
         age = None if seen is None else scan["t"] - seen
-        obs, assoc = pf.associate(scan["z"], prior["labels"], prior["mean"], prior["cov"], prior["r"], age)
+        obs, assoc, agreed = pf.associate(scan["z"], prior["labels"], prior["mean"], prior["cov"], prior["r"], age)
         res = pf.update(obs, n_new=0)
         best = int(np.argmax(res.logw))
         stats = {
@@ -191,7 +191,7 @@ class PoseFilterNode:
             "new": int(np.sum(assoc[best] == NEW)),
             "rejected": int(np.sum(assoc[best] == REJECTED)),
         }
-        particles = {**particles_message(scan, res, stats), "assoc": assoc}
+        particles = {**particles_message(scan, res, stats), "assoc": assoc, "agreed": agreed}
         return [("particles", particles), self._pose(run, pose_estimate(res.poses, res.logw))]
 
     # -- keyframes ----------------------------------------------------------------------------

@@ -95,7 +95,7 @@ class PoseFilter:
         cov: np.ndarray,
         r: np.ndarray,
         age: np.ndarray | None = None,
-    ) -> tuple[ScanObservation, np.ndarray]:
+    ) -> tuple[ScanObservation, np.ndarray, np.ndarray]:
         """Each particle's association of observations ``z`` (n, 2) with its prior landmarks
         (``labels`` (M, K), -1 padding; ``mean``, ``cov``) at its predicted pose, with the motion
         covariance where the sampler keeps one (FastSLAM 2.0's proposal, corrected PSO).
@@ -105,8 +105,11 @@ class PoseFilter:
         carry no pose uncertainty of their own, and at a loop closure the drift of the whole set
         can be many σ of R, so without it every old landmark would be re-created as new.
 
-        Returns the scan observation for the sampler (per particle, observation j's landmark) and
-        ``assoc`` (M, n): the landmark's label, NEW or REJECTED (common/association.py).
+        Returns the scan observation for the sampler (per particle, observation j's landmark),
+        ``assoc`` (M, n): the landmark's label, NEW or REJECTED (common/association.py), and
+        ``agreed`` (M, n): the pair passes the gate without the drift widening too (the mapper then
+        restarts the landmark's age; at a loop closure the first association does not bring the
+        particles to the old landmark yet, and the next scans need the wide gate as well).
         """
         c = np.ascontiguousarray
         m, n = len(self.poses), len(z)
@@ -118,11 +121,12 @@ class PoseFilter:
         if age is not None and self.cfg.association_drift > 0.0:  # a landmark out of sight for long
             drift = self.cfg.association_drift**2 * np.maximum(age, 0.0)
             cov_assoc = cov + drift[..., None, None] * np.eye(2)
-        col, _ = K.associate(
+        col, _, agreed = K.associate(
             c(poses),
             c(z, dtype=np.float64),
             c(mean),
             c(cov_assoc),
+            c(cov),
             c(labels >= 0),
             c(r),
             c(pv),
@@ -140,7 +144,7 @@ class PoseFilter:
             lm_cov = np.where(used[..., None, None], cov[rows, safe], np.eye(2))
             assoc = np.where(used, labels[rows, safe], col)
         obs = ScanObservation(c(z, dtype=np.float64), lm_mean, lm_cov, r, used=used, logp0=self.logp0)
-        return obs, assoc
+        return obs, assoc, (agreed if self.cfg.association_hold_drift else True) & used
 
     # -- control step -------------------------------------------------------------------------
     def predict(self, u: np.ndarray, dt: float) -> None:

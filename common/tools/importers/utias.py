@@ -351,12 +351,15 @@ def import_config(
         world=run.world["name"],
         scenario=dataclasses.replace(load_scenario(scenario), loops=1),
         # with --association ml: slow robots, so little drift while a landmark is out of sight, and a
-        # camera that misses landmarks in its field often, so a modest penalty for a miss
+        # camera that misses landmarks in its field often, so a modest penalty for a miss; a landmark's
+        # age restarts at every association (held until agreement, 93.0 % went to their own cluster
+        # instead of 95.0 %: docs/results/association.md)
         filter=make_filter_config(
             "fastslam1",
             gate_probability=gate_probability,
             association_drift=UTIAS_ASSOCIATION_DRIFT,
             evidence_miss=UTIAS_EVIDENCE_MISS,
+            association_hold_drift=False,
         ),
     )
 

@@ -485,6 +485,7 @@ def import_config(run: VictoriaParkRun, scenario: str = SCENARIO, gate_probabili
             association="ml",
             gate_probability=gate_probability,
             evidence_range_m=EVIDENCE_RANGE,
+            association_hold_drift=False,  # whole run, FastSLAM 1.0, seed 1: 2.2 m as it is, 12.8 m held
             weighting="corrected",  # for --variant pso and nf-pso: the paper's rule diverges here
             r_statistic="innovation",  # for anfis and nf-pso: the paired one learns the detector's repeatability
         ),
