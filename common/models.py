@@ -261,6 +261,16 @@ def sensor_poses(poses: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
     return out
 
 
+def turned_poses(poses: np.ndarray, yaw_deg: float) -> np.ndarray:
+    """Poses (..., 3) with the heading turned ``yaw_deg`` left: where a sensor mounted with that yaw
+    faces; ``poses`` itself for no yaw."""
+    if yaw_deg == 0.0:
+        return poses
+    out = np.array(poses, dtype=np.float64, copy=True)
+    out[..., 2] += math.radians(yaw_deg)
+    return out
+
+
 def vehicle_poses(sensor: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
     """The inverse of :func:`sensor_poses`."""
     if offset is None:

@@ -7,6 +7,7 @@ resuming from garbage. Pure numpy, no I/O: the filter math modules use it for th
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -52,6 +53,18 @@ def integer(state: Any, name: str, minimum: int = 0) -> int:
     if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
         raise StateError(f"saved state field {name!r} must be an integer >= {minimum}")
     return v
+
+
+def optional_number(state: Any, name: str) -> float | None:
+    """Finite number ``name``, or None where the state does not hold it (written before it was kept)."""
+    if not isinstance(state, dict):
+        raise StateError(f"saved state has no field {name!r}")
+    v = state.get(name)
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise StateError(f"saved state field {name!r} must be a finite number or absent")
+    return float(v)
 
 
 def flag(state: Any, name: str) -> bool:

@@ -17,7 +17,7 @@ import numpy as np
 
 from swarmslam.common import kernels as K
 from swarmslam.common.association import NEW, REJECTED, in_view, new_label
-from swarmslam.common.models import inverse_observe
+from swarmslam.common.models import inverse_observe, turned_poses
 
 
 @dataclass
@@ -170,11 +170,11 @@ class AssociatedMaps:
         # misses: landmarks of the prior in the field of view and not associated
         seen = np.zeros(prior.labels.shape, dtype=bool)
         seen[rows, kcol] = True
-        facing = poses
-        if fov_yaw_deg != 0.0:
-            facing = np.array(poses, dtype=np.float64, copy=True)
-            facing[:, 2] += np.radians(fov_yaw_deg)
-        view = in_view(facing, prior.mean, max_range, fov_deg, view_margin) & (prior.labels >= 0) & ~seen
+        view = (
+            in_view(turned_poses(poses, fov_yaw_deg), prior.mean, max_range, fov_deg, view_margin)
+            & (prior.labels >= 0)
+            & ~seen
+        )
         mr, mk = np.nonzero(view)
         self.evidence[mr, prior.cols[mr, mk]] -= miss
         # new landmarks

@@ -16,7 +16,6 @@ inputs not yet consumed (timing-dependent; a resumed mapper is fed every message
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -385,7 +384,7 @@ class MapperNode:
                 saved.array(a, "covs", "f8", m, "C", 2, 2, sizes=sizes),
                 saved.array(a, "evidence", "f8", m, "C", sizes=sizes),
                 saved.array(a, "seen", "f8", m, "C", sizes=sizes),
-                _last_t(a),
+                saved.optional_number(a, "last_t"),
             )
             self.amaps = amaps
             self.last_poses = saved.array(st, "last_poses", "f8", m, 3)
@@ -395,11 +394,3 @@ class MapperNode:
         self.scans, self.particles = {}, {}
         self.consumed, self.sent = resumed_counts(keyframe, self)
         return dict(self.sent)
-
-
-def _last_t(associated: dict[str, Any]) -> float | None:
-    """The saved time of the last scan the maps applied (None: a keyframe written before it was kept)."""
-    v = associated.get("last_t")
-    if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
-        raise saved.StateError("saved state field 'last_t' must be a finite number or absent")
-    return None if v is None else float(v)

@@ -144,7 +144,7 @@ class PoseFilter:
             lm_cov = np.where(used[..., None, None], cov[rows, safe], np.eye(2))
             assoc = np.where(used, labels[rows, safe], col)
         obs = ScanObservation(c(z, dtype=np.float64), lm_mean, lm_cov, r, used=used, logp0=self.logp0)
-        return obs, assoc, (agreed if self.cfg.association_hold_drift else True) & used
+        return obs, assoc, agreed if self.cfg.association_hold_drift else used
 
     # -- control step -------------------------------------------------------------------------
     def predict(self, u: np.ndarray, dt: float) -> None:

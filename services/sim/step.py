@@ -15,7 +15,7 @@ import numpy as np
 
 from swarmslam.common import fmath as fm
 from swarmslam.common.config import Scenario
-from swarmslam.common.models import sensor_poses
+from swarmslam.common.models import sensor_poses, turned_poses
 from swarmslam.common.rng import SIM_CONTROL, SIM_DETECTION, SIM_SCAN, step_rng
 from swarmslam.common.world import World
 
@@ -175,10 +175,7 @@ class Simulator:
 
     def _scan(self, pose: np.ndarray, t: float) -> dict[str, Any]:
         st, sc, w = self.state, self.sc, self.world
-        pose = sensor_poses(pose, self.mount)  # the sensor sees from its mount, facing its yaw
-        if sc.sensor_yaw_deg != 0.0:
-            pose = np.array(pose, dtype=np.float64, copy=True)
-            pose[2] += math.radians(sc.sensor_yaw_deg)
+        pose = turned_poses(sensor_poses(pose, self.mount), sc.sensor_yaw_deg)  # from its mount, facing its yaw
         idx = visible(pose, w.landmarks, sc.max_range, sc.fov_deg)
         lm = w.landmarks[idx]
         dx, dy = lm[:, 0] - pose[0], lm[:, 1] - pose[1]
