@@ -27,6 +27,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import statistics
 import sys
 import time
@@ -82,21 +83,26 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any], dict[str, Any], dict[
 
 
 def write_source(path: Path, out: Path, duration: float | None, offsets: dict[str, float]) -> Path:
-    """The imported recording, with the data offsets applied (the importer's own stream when none)."""
+    """The imported recording, with the data offsets applied (the importer's own stream when none).
+    Written beside ``out`` and renamed onto it, so that another invocation on the same scratch
+    folder, reading ``out`` meanwhile, never sees a part-written file."""
+    part = out.with_name(f"{out.name}.{os.getpid()}.part")
     if not offsets:
-        import_victoria_park(path, out, duration=duration)
-        return out
-    run = build_run(load_mat(path), source=str(path), duration=duration)
-    run.u[:, 1] += math.radians(offsets.get("steer_offset_deg", 0.0))
-    for z in run.scan_z:
-        z[:, 1] = wrap(z[:, 1] + math.radians(offsets.get("bearing_offset_deg", 0.0)))
-    meta = {"created_by": "benchmarks/victoria_park_runs.py", "import": {**run.stats.to_dict(), "offsets": offsets}}
-    write_offline_recording(out, import_config(run), stamped(run), metadata=meta)
+        import_victoria_park(path, part, duration=duration)
+    else:
+        run = build_run(load_mat(path), source=str(path), duration=duration)
+        run.u[:, 1] += math.radians(offsets.get("steer_offset_deg", 0.0))
+        for z in run.scan_z:
+            z[:, 1] = wrap(z[:, 1] + math.radians(offsets.get("bearing_offset_deg", 0.0)))
+        meta = {"created_by": "benchmarks/victoria_park_runs.py", "import": {**run.stats.to_dict(), "offsets": offsets}}
+        write_offline_recording(part, import_config(run), stamped(run), metadata=meta)
+    os.replace(part, out)
     return out
 
 
 def path_errors(run_dir: Path) -> dict[str, Any]:
-    """Antenna path against the GPS fixes: plain and rigidly fitted RMS, and the error per fix over time."""
+    """Antenna path against the GPS fixes: plain and rigidly fitted RMS, and per fix over time the
+    estimated antenna position and its plain and fitted errors."""
     rec = read_recording(run_dir / RECORDING_NAME, topics=("pose", "truth"))
     poses: dict[int, np.ndarray] = {}
     truth: dict[int, tuple[float, np.ndarray]] = {}
@@ -120,6 +126,7 @@ def path_errors(run_dir: Path) -> dict[str, Any]:
         "fit_rotation_deg": math.degrees(theta),
         "t": t.tolist(),
         "gps": gps.tolist(),
+        "est": est.tolist(),
         "error_m": plain.tolist(),
         "fitted_error_m": fitted.tolist(),
     }

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import pstats
 import signal
 import subprocess
 import sys
@@ -63,9 +65,14 @@ def test_closing_the_host_ends_what_it_started(tmp_path: Path) -> None:
 
 
 def test_a_run_forks_its_services_from_one_host(tmp_path: Path) -> None:
-    out = tmp_path / "run"
+    """... and reports each one's CPU time in the summary; with SWARMSLAM_PROFILE_DIR each service
+    leaves its cProfile statistics there."""
+    out, profiles = tmp_path / "run", tmp_path / "profiles"
     cmd = [sys.executable, "-m", "swarmslam.common.cli.main", "run", "--world", "small", "--loops", "1"]
-    p = subprocess.Popen([*cmd, "--particles", "5", "--rate", "4", "--out", str(out), "--quiet", "--run", "host"])
+    env = dict(os.environ, SWARMSLAM_PROFILE_DIR=str(profiles))
+    p = subprocess.Popen(
+        [*cmd, "--particles", "5", "--rate", "4", "--out", str(out), "--quiet", "--run", "host"], env=env
+    )
     try:
         parents = {
             find_service(p.pid, s, timeout=120).ppid()
@@ -75,7 +82,14 @@ def test_a_run_forks_its_services_from_one_host(tmp_path: Path) -> None:
         assert "service_host" in " ".join(psutil.Process(parents.pop()).cmdline())
     finally:
         assert p.wait(timeout=240) == 0
-    assert (out / "summary.json").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    services = {"sim", "pose_filter", "mapper", "evaluator", "recorder"}
+    assert set(summary["cpu_s"]) == services
+    assert all(0.0 < v < 240.0 for v in summary["cpu_s"].values()), summary["cpu_s"]
+    written = sorted(profiles.glob("*.prof"))
+    assert {f.name.rsplit("-", 1)[0] for f in written} == {"sim", "pose-filter", "mapper", "evaluator", "record"}
+    for f in written:
+        assert pstats.Stats(str(f)).total_tt > 0.0
 
 
 def test_a_killed_host_takes_its_services_with_it(tmp_path: Path) -> None:

@@ -13,9 +13,13 @@ Protocol, one line each: the launcher starts the host early, so that its imports
 launcher's own start, and writes ``go`` once the kernels are compiled (``compile_first``); the host
 loads them and says ``ready``. Then, one JSON object per line, the launcher writes ``{"argv": [...], "log": path, "append":
 bool, "env": {...}}`` on the host's stdin; the host answers ``{"started": pid}`` and, when a child
-ends, ``{"exit": pid, "code": n}`` (``-signal`` for a killed one, as ``subprocess`` says). When its
+ends, ``{"exit": pid, "code": n, "cpu_s": s}`` (``-signal`` for a killed one, as ``subprocess``
+says; its CPU seconds, user and system, from ``wait4``). When its
 stdin closes (the launcher is gone) it kills its children and exits. Single-threaded: it forks
 only from its one thread, so no lock can be held across a fork.
+
+``SWARMSLAM_PROFILE_DIR=DIR`` in the launcher's environment runs each service under cProfile and
+writes ``DIR/<command>-<pid>.prof`` when it ends (docs/operations.md).
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import signal
 import sys
 import time
 import traceback
+from pathlib import Path
 from typing import Any
 
 import setproctitle
@@ -38,6 +43,7 @@ from swarmslam.common.runtime.host_client import GO, READY
 T0 = time.monotonic()  # the host's start, for its ready line
 
 POLL_S = 0.05
+PROFILE_ENV = "SWARMSLAM_PROFILE_DIR"
 PR_SET_PDEATHSIG = 1
 
 
@@ -74,7 +80,8 @@ def _child(request: dict[str, Any]) -> None:
         sys.argv = ["swarmslam", *argv]
         from swarmslam.common.cli.main import main
 
-        code = main(argv)
+        profile_dir = os.environ.get(PROFILE_ENV)
+        code = _profiled(main, argv, Path(profile_dir)) if profile_dir else main(argv)
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else 1
     except BaseException:
@@ -86,6 +93,18 @@ def _child(request: dict[str, Any]) -> None:
             sys.stderr.flush()
         finally:
             os._exit(code)
+
+
+def _profiled(main: Any, argv: list[str], folder: Path) -> int:
+    """Run ``main(argv)`` under cProfile and write ``folder/<command>-<pid>.prof`` (``SWARMSLAM_PROFILE_DIR``)."""
+    import cProfile
+
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(main, argv)
+    finally:
+        folder.mkdir(parents=True, exist_ok=True)
+        prof.dump_stats(folder / f"{argv[0]}-{os.getpid()}.prof")
 
 
 def _die_with_parent() -> None:
@@ -106,14 +125,14 @@ def _say(obj: dict[str, Any] | str) -> None:
 def _reap(children: set[int]) -> None:
     while children:
         try:
-            pid, status = os.waitpid(-1, os.WNOHANG)
+            pid, status, usage = os.wait4(-1, os.WNOHANG)
         except ChildProcessError:
             return
         if pid == 0:
             return
         children.discard(pid)
         code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
-        _say({"exit": pid, "code": code})
+        _say({"exit": pid, "code": code, "cpu_s": round(usage.ru_utime + usage.ru_stime, 3)})
 
 
 def serve() -> int:

@@ -45,10 +45,12 @@ class HostedProcess:
     def __init__(self, pid: int) -> None:
         self.pid = pid
         self.returncode: int | None = None
+        self.cpu_s: float | None = None  # user and system CPU seconds, once it has ended
         self._ended = threading.Event()
 
-    def _exited(self, code: int) -> None:
+    def _exited(self, code: int, cpu_s: float | None = None) -> None:
         self.returncode = code
+        self.cpu_s = cpu_s
         self._ended.set()
 
     def poll(self) -> int | None:
@@ -83,7 +85,7 @@ class ServiceHost:
         )
         self._started: queue.Queue[int | None] = queue.Queue()
         self._children: dict[int, HostedProcess] = {}
-        self._early: dict[int, int] = {}  # exits reported before their start was taken
+        self._early: dict[int, tuple[int, float | None]] = {}  # exits reported before their start was taken
         self._lock = threading.Lock()
         self._ready = threading.Event()
         self._went = False
@@ -102,12 +104,13 @@ class ServiceHost:
                 self._started.put(int(msg["started"]))
             elif "exit" in msg:
                 pid, code = int(msg["exit"]), int(msg["code"])
+                cpu = msg.get("cpu_s")
                 with self._lock:
                     child = self._children.get(pid)
                     if child is None:
-                        self._early[pid] = code
+                        self._early[pid] = (code, cpu)
                 if child is not None:
-                    child._exited(code)
+                    child._exited(code, cpu)
         self._started.put(None)  # the host is gone: no more starts; the kernel kills its children
         with self._lock:
             orphans = [c for c in self._children.values() if c.returncode is None]
@@ -157,7 +160,7 @@ class ServiceHost:
             self._children[pid] = child
             early = self._early.pop(pid, None)
         if early is not None:
-            child._exited(early)
+            child._exited(*early)
         return child
 
     def close(self) -> None:
@@ -172,4 +175,7 @@ class ServiceHost:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
+        self._reader.join(timeout=ORPHAN_WAIT_S + 1.0)  # it reads the host's last words, then ends
+        if self.proc.stdout is not None and not self._reader.is_alive():
+            self.proc.stdout.close()
         self._log.close()

@@ -440,6 +440,8 @@ def finish_summary(res: RunResult, launcher: Launcher, wall: float, source: str 
                 for n, st in launcher.statuses.items()
                 if n in launcher.best_effort
             },
+            # per service forked by the service host: CPU seconds, user and system (None otherwise)
+            "cpu_s": {n: getattr(p, "cpu_s", None) for n, p in launcher.procs.items()},
             "run_id": launcher.cfg.run_id,
             "recording": str(res.recording) if res.recording else None,
         }

@@ -737,6 +737,7 @@ def bench_pipeline(
         "messages_lost": summary.get("messages_lost"),
         "messages_rejected": summary.get("messages_rejected"),
         "service_peak_rss_mb": memory,
+        "service_cpu_s": {k: v for k, v in (summary.get("cpu_s") or {}).items() if v is not None},
         "rmse_position_m": summary.get("rmse_position_m"),
         "kept": str(folder) if out else None,
     }
@@ -936,6 +937,10 @@ def format_report(report: dict[str, Any]) -> str:
             f"  {_fmt(pipe['messages_per_s'], '.0f')} messages/s ({pipe['messages_recorded']} recorded); "
             f"lost {pipe['messages_lost']}, rejected {pipe['messages_rejected']}",
         ]
+        cpu = pipe.get("service_cpu_s") or {}
+        if cpu:
+            per = ", ".join(f"{k} {v:.2f}" for k, v in sorted(cpu.items()))
+            lines.append(f"  CPU seconds per service (user + system): {per}; {sum(cpu.values()):.2f} in all")
     for c in report["cases"]:
         if c["kind"] == "map_scaling" and c["status"] == "ok":
             nodes = ", ".join(f"{k} {1e3 * v / c['scans']:.3f}" for k, v in sorted(c["node_s"].items()))
