@@ -28,6 +28,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import statistics
 import sys
 import time
@@ -68,7 +69,7 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any], dict[str, Any], dict[
     scenario: dict[str, Any] = {}
     filt: dict[str, Any] = {}
     data: dict[str, float] = {}
-    for item in filter(None, rest.split(",")):
+    for item in filter(None, re.split(r",(?![^\[]*\])", rest)):  # commas inside [...] belong to a list value
         key, _, value = item.partition("=")
         v: Any = None if value in ("none", "None") else json.loads(value)
         if key.startswith("filter."):

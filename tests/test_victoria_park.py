@@ -15,6 +15,8 @@ import pytest
 import scipy.io
 
 from swarmslam.common.cli.main import main
+from swarmslam.common.cli.options import VARIANT_FIELDS
+from swarmslam.common.config import make_filter_config
 from swarmslam.common.intervals import steps_in
 from swarmslam.common.messages import decode
 from swarmslam.common.recording import read_recording
@@ -246,3 +248,18 @@ def test_the_whole_run_stays_with_gps(victoria_park, tmp_path):
     assert summary["inputs_complete"] and summary["scans"] == 7248
     assert summary["rmse_position_m"] < 5.0, summary["rmse_position_m"]
     assert summary["final_map_labels"] > 200 and summary["duplicate_fraction"] < 0.05
+
+
+def test_an_adapted_r_stays_above_a_trunks_radius(victoria_park, tmp_path):
+    """nf-pso on the first 300 s, 20 particles, seed 6: with R free to fall to 1 mm it did so within
+    3 s and the estimate turned by 6.6°, 9.6 m RMS; with the importer's floor at a trunk's radius,
+    2.1 m measured (seeds 2, 4, 9: 3.6-7.6 m against 1.8-2.1 m)."""
+    out = tmp_path / "vp300.mcap"
+    import_victoria_park(victoria_park, out, duration=300.0)
+    cfg = recorded_config(read_recording(out, topics=()))
+    keep = {f.name: getattr(cfg.filter, f.name) for f in dataclasses.fields(cfg.filter) if f.name not in VARIANT_FIELDS}
+    fc = make_filter_config("nf-pso", **{**keep, "particles": 20})
+    cfg = dataclasses.replace(cfg, seed=6, filter=fc, keyframe_every=0)
+    summary = reprocess(out, tmp_path / "re", cfg, record=False)
+    assert summary["inputs_complete"]
+    assert summary["rmse_position_m"] < 4.0, summary["rmse_position_m"]

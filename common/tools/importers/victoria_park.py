@@ -95,6 +95,8 @@ SENSOR_OFFSET = (3.78, 0.50)  # m, (a ahead, b left) of the rear axle's centre: 
 DEFAULT_HEADING_DISTANCE = 10.0  # m of GPS track for the start heading
 MOVING_SPEED = 0.05  # m/s: the encoder speed above which the car is moving (at rest it reads 0)
 EVIDENCE_RANGE = 30.0  # m: the detector reports 61-80 % of the mapped trees in view within it, 2-32 % beyond
+TRUNK_RADIUS = 0.2  # m: the detections' median diameter is 0.42 m (quartiles 0.27-0.61)
+R_FLOOR_BEARING = 0.01  # rad: the default floor, about the half-width of a median trunk at the median range (24 m)
 MAD_TO_SIGMA = 1.4826  # σ of a normal distribution per median absolute deviation
 
 
@@ -474,7 +476,9 @@ def build_run(
 def import_config(run: VictoriaParkRun, scenario: str = SCENARIO, gate_probability: float | None = None) -> RunConfig:
     """The recording's configuration: FastSLAM 1.0 with unknown association (ml) on the ``scenario``
     preset, misses counted within EVIDENCE_RANGE only; should a reprocess pick PSO or an adapted R,
-    the corrected weighting and the innovation statistic (docs/results/victoria_park.md)."""
+    the corrected weighting and the innovation statistic, and an adapted R kept at or above a
+    trunk's radius in range: a point model of a trunk resolves its centre no better, and R at the
+    numerical floor (1 mm) turned the estimate's frame (docs/results/victoria_park.md)."""
     return RunConfig(
         run_id="victoria-park",
         seed=1,
@@ -488,6 +492,7 @@ def import_config(run: VictoriaParkRun, scenario: str = SCENARIO, gate_probabili
             association_hold_drift=False,  # whole run, FastSLAM 1.0, seed 1: 2.2 m as it is, 12.8 m held
             weighting="corrected",  # for --variant pso and nf-pso: the paper's rule diverges here
             r_statistic="innovation",  # for anfis and nf-pso: the paired one learns the detector's repeatability
+            r_floor_sigma=(TRUNK_RADIUS, R_FLOOR_BEARING),  # an adapted R stays above what a trunk's centre resolves
         ),
     )
 
