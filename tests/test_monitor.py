@@ -426,3 +426,54 @@ def test_unknown_association_is_drawn_with_its_statistics(tmp_path: Path) -> Non
     new = [d["Scalars:scalars"][0] for _, _, d in rows["/plots/association/new"]]
     assert sum(new) >= 9  # every true landmark was created once, and clutter besides
     assert rows["/plots/association/reobserved"]
+
+
+def test_rays_start_at_the_mounted_sensor_and_turn_with_its_yaw(tmp_path: Path) -> None:
+    """A sensor 3 m ahead and 0.5 m left of the pose, turned 20° left: the Rerun view's and the
+    Foxglove scene's rays start at the sensor and leave it at the heading plus the yaw plus the
+    bearing (before, the Rerun view drew them from the pose and neither turned them)."""
+    from swarmslam.services.monitor.scene import RaysItem, SceneFollower
+
+    world = tmp_path / "world.json"
+    world.write_text(json.dumps(WORLD))
+    sc = dataclasses.replace(load_scenario("bailey"), loops=1, sensor_ahead=3.0, sensor_left=0.5, sensor_yaw_deg=20.0)
+    cfg = RunConfig(
+        run_id="monitor-mount",
+        seed=1,
+        world=str(world),
+        scenario=sc,
+        filter=make_filter_config("fastslam1", particles=5),
+    )
+    mcap = tmp_path / "mount.mcap"
+    write_recording(mcap, cfg)
+    decoded = [
+        (schema_topic(m.topic), messages.decode(schema_topic(m.topic), m.data)) for m in read_recording(mcap).messages
+    ]
+    pose_at = {p["step"]: p["mean"] for t, m in decoded if t == "pose" for p in split_steps(t, m)}
+    scans = [m for t, m in decoded if t == "scan" and len(m["z"])]
+
+    def expected(scan: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        x, y, th = pose_at[scan["step"]]
+        sx, sy = x + 3.0 * math.cos(th) - 0.5 * math.sin(th), y + 3.0 * math.sin(th) + 0.5 * math.cos(th)
+        a = th + math.radians(20.0) + scan["z"][:, 1]
+        ends = np.stack([sx + scan["z"][:, 0] * np.cos(a), sy + scan["z"][:, 0] * np.sin(a)], axis=1)
+        return np.array([sx, sy]), ends
+
+    convert_recording(mcap, tmp_path / "mount.rrd")
+    rows, _, _ = read_rrd(tmp_path / "mount.rrd")
+    drawn = {s: d for s, _, d in rows["/" + mb.SCAN_RAYS]}
+    assert len(scans) > 100
+    for scan in scans:
+        start, ends = expected(scan)
+        rays = np.array(drawn[scan["scan"]]["LineStrips2D:strips"], dtype=np.float64).reshape(-1, 2, 2)
+        assert np.allclose(rays[:, 0], start, atol=1e-3) and np.allclose(rays[:, 1], ends, atol=1e-3)
+
+    follower = SceneFollower()
+    follower.configure(read_recording(mcap, topics=()).metadata)
+    items = [item for t, m in decoded for item in follower.feed(t, m) if isinstance(item, RaysItem)]
+    by_scan = {item.scan: item for item in items}
+    for scan in scans:
+        start, ends = expected(scan)
+        assert np.allclose(by_scan[scan["scan"]].rays[:, 0], start) and np.allclose(
+            by_scan[scan["scan"]].rays[:, 1], ends
+        )

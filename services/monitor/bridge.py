@@ -51,6 +51,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from swarmslam.common.intervals import STEP_TOPICS, split_steps
+from swarmslam.common.models import sensor_poses, turned_poses
 
 log = logging.getLogger("swarmslam.monitor")
 
@@ -165,6 +166,23 @@ def covariance_ellipses(
     t = np.linspace(0.0, 2.0 * math.pi, n)
     circle = np.stack([np.cos(t), np.sin(t)])  # (2, n)
     return mean[:, None, :] + sigma * np.swapaxes(axes @ circle, -1, -2)
+
+
+def sensor_yaw_of(config: dict[str, Any]) -> float:
+    """The sensor's mounting yaw (deg, left) of a run: ``config`` is a recording's metadata or
+    ``{"config": RunConfig dict}``; 0 where it names none."""
+    cfg = config.get("config") if isinstance(config.get("config"), dict) else {}
+    scenario = cfg.get("scenario") if isinstance(cfg.get("scenario"), dict) else {}
+    try:
+        return float(scenario.get("sensor_yaw_deg", 0.0))
+    except (TypeError, ValueError):
+        return 0.0
+
+
+def mounted_sensor(pose: np.ndarray, offset: np.ndarray | None, yaw_deg: float) -> np.ndarray:
+    """The sensor's pose (3,) for the vehicle pose (3,): mounted at ``offset`` (ahead, left; None for
+    at the pose) and turned ``yaw_deg`` left, where its rays start and the bearings count from."""
+    return turned_poses(sensor_poses(np.asarray(pose, dtype=np.float64), offset), yaw_deg)
 
 
 def scan_rays(pose: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -354,6 +372,8 @@ class RerunBridge:
         self.t = 0.0
         self.wheelbase = 4.0
         self.r_true: np.ndarray | None = None
+        self.sensor_offset: np.ndarray | None = None  # from the world message
+        self.sensor_yaw_deg = 0.0  # from the run's configuration (log_config)
         self.true_trail = _Trail()
         self.est_trail = _Trail()
         self.smoother_trail = _Trail()
@@ -432,6 +452,7 @@ class RerunBridge:
         """Show the run's configuration (a recording's metadata or a RunConfig dict), as static text."""
         text = "```json\n" + json.dumps(config, indent=1, sort_keys=True, default=str) + "\n```"
         with self._lock:
+            self.sensor_yaw_deg = sensor_yaw_of(config)
             self.rec.log(CONFIG, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
 
     def close(self) -> None:
@@ -466,6 +487,7 @@ class RerunBridge:
 
     def _world(self, msg: dict[str, Any]) -> None:
         self.wheelbase = float(msg["wheelbase"])
+        self.sensor_offset = msg.get("sensor_offset")  # the sensor's mount, off the pose (a car's laser)
         self.r_true = msg.get("r_true")
         lm = msg["landmarks"]
         labels = [str(int(i)) for i in msg["ids"]]
@@ -516,7 +538,7 @@ class RerunBridge:
 
     def _rays(self, scan: dict[str, Any], pose: np.ndarray) -> None:
         self._at(scan["scan"], scan["t"])
-        rays = scan_rays(pose, scan["z"])
+        rays = scan_rays(mounted_sensor(pose, self.sensor_offset, self.sensor_yaw_deg), scan["z"])
         self.rec.log(SCAN_RAYS, rr.LineStrips2D(rays))
 
     def _pose(self, msg: dict[str, Any]) -> None:

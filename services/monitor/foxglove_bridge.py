@@ -194,7 +194,10 @@ class FoxgloveBridge:
             self._text(TextItem(self.follower.t, lv, text))
 
     def log_config(self, config: dict[str, Any]) -> None:
-        """Nothing to draw: a recording's configuration goes in the exported file's metadata."""
+        """Nothing to draw (a recording's configuration goes in the exported file's metadata); the
+        scene takes the sensor's mounting yaw from it."""
+        with self._lock:
+            self.follower.configure(config)
 
     def close(self) -> None:
         """Nothing to flush here: the sink (an MCAP writer or a server) is closed by its owner."""

@@ -10,7 +10,7 @@ export) and the ROS 2 export show the same scene (docs/usage.md, "Foxglove, ROS 
 - :class:`PathItem`: the path since the previous scan, joined to it (paths go out as increments,
   so a view's data stay linear in the run's length);
 - :class:`RaysItem`: a scan's rays from the sensor, at the estimated pose of its step (and the
-  world's ``sensor_offset``, where the sensor is mounted off the pose);
+  world's ``sensor_offset`` and the configuration's yaw, where the sensor is mounted off the pose);
 - :class:`ParticlesItem`, :class:`LandmarksItem` (the map estimate: every landmark a ``map``
   message holds, keyed by id, or by label under unknown data association, and ``map_final``'s
   whole map), :class:`SeriesItem` (the plotted figures), :class:`TextItem` (events) and
@@ -31,8 +31,7 @@ from typing import Any
 import numpy as np
 
 from swarmslam.common.intervals import STEP_TOPICS, split_steps
-from swarmslam.common.models import sensor_poses
-from swarmslam.services.monitor.bridge import covariance_ellipses, scan_rays
+from swarmslam.services.monitor.bridge import covariance_ellipses, mounted_sensor, scan_rays, sensor_yaw_of
 
 POSE_MEMORY = 4096  # recent pose estimates kept by step, for the scans' rays and the 2σ bounds
 SCANS_WAITING = 64  # scans kept while their pose estimate has not arrived
@@ -196,11 +195,17 @@ class SceneFollower:
         self.t = 0.0
         self.r_true: np.ndarray | None = None
         self.sensor_offset: np.ndarray | None = None
+        self.sensor_yaw_deg = 0.0  # the mount's yaw, from the run's configuration (``configure``)
         self.true_trail = _Trail()
         self.est_trail = _Trail()
         self.poses: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.scans_waiting: OrderedDict[int, dict[str, Any]] = OrderedDict()
         self.scans_estimated = 0
+
+    def configure(self, config: dict[str, Any]) -> None:
+        """Take what the view needs from the run's configuration (a recording's metadata or
+        ``{"config": ...}``): the sensor's mounting yaw."""
+        self.sensor_yaw_deg = sensor_yaw_of(config)
 
     def feed(self, topic: str, msg: dict[str, Any]) -> list[Item]:
         """The items one message adds; [] for a topic the view does not draw."""
@@ -260,7 +265,7 @@ class SceneFollower:
 
     def _rays(self, scan: dict[str, Any], pose: np.ndarray) -> RaysItem:
         z = np.asarray(scan["z"], dtype=np.float64).reshape(-1, 2)
-        sensor = sensor_poses(np.asarray(pose, dtype=np.float64), self.sensor_offset)
+        sensor = mounted_sensor(pose, self.sensor_offset, self.sensor_yaw_deg)
         return RaysItem(float(scan["t"]), int(scan["scan"]), sensor, scan_rays(sensor, z))
 
     def _pose(self, msg: dict[str, Any]) -> list[Item]:
