@@ -40,7 +40,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from victoria_park_runs import path_errors  # noqa: E402 - a sibling script, not a package
 
 
-def heading_offset(t: np.ndarray, est: np.ndarray, gps: np.ndarray, window: float, every: float = 5.0) -> tuple:
+def heading_offset(
+    t: np.ndarray, est: np.ndarray, gps: np.ndarray, window: float, every: float = 5.0
+) -> tuple[np.ndarray, np.ndarray]:
     """The rotation (deg) of the rigid fit of ``est`` onto ``gps`` (both (n, 2) at times ``t``)
     within ``window`` s centred on each of a grid of times ``every`` s apart."""
     grid = np.arange(t[0] + window / 2, t[-1] - window / 2, every)

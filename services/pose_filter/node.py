@@ -191,7 +191,9 @@ class PoseFilterNode:
             "new": int(np.sum(assoc[best] == NEW)),
             "rejected": int(np.sum(assoc[best] == REJECTED)),
         }
-        particles = {**particles_message(scan, res, stats), "assoc": assoc, "agreed": agreed}
+        particles = {**particles_message(scan, res, stats), "assoc": assoc}
+        if agreed is not None:
+            particles["agreed"] = agreed
         return [("particles", particles), self._pose(run, pose_estimate(res.poses, res.logw))]
 
     # -- keyframes ----------------------------------------------------------------------------

@@ -95,7 +95,7 @@ class PoseFilter:
         cov: np.ndarray,
         r: np.ndarray,
         age: np.ndarray | None = None,
-    ) -> tuple[ScanObservation, np.ndarray, np.ndarray]:
+    ) -> tuple[ScanObservation, np.ndarray, np.ndarray | None]:
         """Each particle's association of observations ``z`` (n, 2) with its prior landmarks
         (``labels`` (M, K), -1 padding; ``mean``, ``cov``) at its predicted pose, with the motion
         covariance where the sampler keeps one (FastSLAM 2.0's proposal, corrected PSO).
@@ -109,7 +109,8 @@ class PoseFilter:
         ``assoc`` (M, n): the landmark's label, NEW or REJECTED (common/association.py), and
         ``agreed`` (M, n): the pair passes the gate without the drift widening too (the mapper then
         restarts the landmark's age; at a loop closure the first association does not bring the
-        particles to the old landmark yet, and the next scans need the wide gate as well).
+        particles to the old landmark yet, and the next scans need the wide gate as well); None
+        without ``association_hold_drift``: every association restarts the age.
         """
         c = np.ascontiguousarray
         m, n = len(self.poses), len(z)
@@ -144,7 +145,7 @@ class PoseFilter:
             lm_cov = np.where(used[..., None, None], cov[rows, safe], np.eye(2))
             assoc = np.where(used, labels[rows, safe], col)
         obs = ScanObservation(c(z, dtype=np.float64), lm_mean, lm_cov, r, used=used, logp0=self.logp0)
-        return obs, assoc, agreed if self.cfg.association_hold_drift else used
+        return obs, assoc, agreed if self.cfg.association_hold_drift else None
 
     # -- control step -------------------------------------------------------------------------
     def predict(self, u: np.ndarray, dt: float) -> None:
