@@ -61,3 +61,35 @@ def paired_table(
         line += "".join(f"{format(c.value(rs), c.spec):>{c.width}}" for c in columns)
         lines.append(line)
     return "\n".join(lines)
+
+
+def pool_associations(known: Rows, ml: Rows, resamples: int, rng: np.random.Generator) -> dict[str, Any]:
+    """Pool paired known/ml runs (``known[i]`` and ``ml[i]`` one seed of one recording): the
+    observation shares over all accepted observations, the medians and their ratio, and 90 %
+    bootstrap intervals of the ratio and the own-cluster share (runs resampled in pairs)."""
+    if len(known) != len(ml) or not ml:
+        raise ValueError(f"expected paired runs, got {len(known)} known and {len(ml)} ml")
+    rmse = np.array([[k["rmse_position_m"], m["rmse_position_m"]] for k, m in zip(known, ml, strict=True)])
+    acc = np.array([m["association_accepted"] for m in ml], dtype=np.float64)
+    share = {f: np.array([m[f"association_{f}_fraction"] for m in ml]) * acc for f in ("own", "cluster", "wrong")}
+    both = share["own"] + share["cluster"]
+    n = len(ml)
+    picks = rng.integers(0, n, (resamples, n))
+    ratios = np.median(rmse[picks, 1], axis=1) / np.median(rmse[picks, 0], axis=1)
+    own_cluster = both[picks].sum(axis=1) / np.maximum(acc[picks].sum(axis=1), 1.0)
+    total = max(float(acc.sum()), 1.0)
+    known_median, ml_median = float(np.median(rmse[:, 0])), float(np.median(rmse[:, 1]))
+    return {
+        "runs": n,
+        "accepted": int(acc.sum()),
+        "own": float(share["own"].sum() / total),
+        "cluster": float(share["cluster"].sum() / total),
+        "own_cluster": float(both.sum() / total),
+        "wrong": float(share["wrong"].sum() / total),
+        "known_median": known_median,
+        "ml_median": ml_median,
+        "ratio": ml_median / known_median,
+        "ml_better": int(np.sum(rmse[:, 1] < rmse[:, 0])),
+        "ratio_interval": (float(np.percentile(ratios, 5)), float(np.percentile(ratios, 95))),
+        "own_cluster_interval": (float(np.percentile(own_cluster, 5)), float(np.percentile(own_cluster, 95))),
+    }
