@@ -45,6 +45,7 @@ import numpy as np
 
 from swarmslam.common.config import RunConfig, load_scenario, make_filter_config
 from swarmslam.common.models import wrap
+from swarmslam.common.studies.experiment import robust_sd
 from swarmslam.common.tools.importers.utias import DEFAULT_ODOMETRY_DELAY, MrclamRobot, import_utias, load_robot
 from swarmslam.common.tools.replay import load_recording, recorded_config, reprocess
 from swarmslam.common.world import data_root
@@ -180,9 +181,6 @@ def calibrate(data: MrclamRobot, delay: float = 0.2, window: float = 5.0) -> dic
     er = data.z[ok, 0] - np.hypot(l_xy[:, 0] - px, l_xy[:, 1] - py)
     eb = wrap(data.z[ok, 1] - (np.arctan2(l_xy[:, 1] - py, l_xy[:, 0] - px) - pth))
 
-    def robust(e: np.ndarray) -> float:
-        return float(1.4826 * np.median(np.abs(e - np.median(e))))
-
     good = er > -0.4  # the gross outliers out, as the gate takes them out of the filter
     lagged = {
         f"{name}_lag{lag:g}s": value
@@ -198,8 +196,8 @@ def calibrate(data: MrclamRobot, delay: float = 0.2, window: float = 5.0) -> dic
         "turn_scale": turn_scale,
         "sigma_displacement": float(np.std(res_d) / np.sqrt(window)),
         "sigma_turn_deg": float(np.degrees(np.std(res_h)) / np.sqrt(window)),
-        "sigma_r_robust": robust(er),
-        "sigma_b_deg_robust": float(np.degrees(robust(eb))),
+        "sigma_r_robust": robust_sd(er),
+        "sigma_b_deg_robust": float(np.degrees(robust_sd(eb))),
         "range_outliers": float(np.mean(er < -0.4)),
         "measurements": int(ok.sum()),
         **lagged,

@@ -24,6 +24,7 @@ from swarmslam.common.intervals import split_steps
 from swarmslam.common.messages import decode
 from swarmslam.common.models import wrap
 from swarmslam.common.recording import read_recording
+from swarmslam.common.studies.experiment import robust_sd
 from swarmslam.common.tools.replay import recorded_config
 
 
@@ -87,11 +88,6 @@ def range_errors(paths: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]
                 out.append((rng, z[0] - rng, float(wrap(z[1] - math.atan2(d[1], d[0]) + pose[2]))))
     a = np.asarray(out, dtype=np.float64).reshape(-1, 3)
     return a[:, 0], a[:, 1], a[:, 2]
-
-
-def robust_sd(v: np.ndarray) -> float:
-    """1.4826 times the median absolute deviation: the s.d. of the Gaussian core, outliers aside."""
-    return float(1.4826 * np.median(np.abs(v - np.median(v))))
 
 
 def main(argv: list[str] | None = None) -> int:

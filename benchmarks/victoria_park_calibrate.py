@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
+from swarmslam.common.studies.experiment import robust_sd
 from swarmslam.common.tools.importers.victoria_park import (
     ENCODER_OFFSET,
     SENSOR_OFFSET,
@@ -202,8 +203,7 @@ def odometry_noise(run: VictoriaParkRun) -> list[dict]:
             ratio.append(lg / ld if ld > 1.0 else np.nan)
             vs.append(0.5 * (speed[i] + speed[j]))
         dh_a, dd_a = np.asarray(dh), np.asarray(dd)
-        robust_h = 1.4826 * float(np.median(np.abs(dh_a - np.median(dh_a))))
-        robust_d = 1.4826 * float(np.median(np.abs(dd_a - np.median(dd_a))))
+        robust_h, robust_d = robust_sd(dh_a), robust_sd(dd_a)
         dt = 0.025
         rows.append(
             {

@@ -190,6 +190,7 @@ def test_paired_statistics_on_a_hand_made_table() -> None:
     assert (tie.n, tie.win_rate) == (2, 0.75)
     assert E.median_ci(range(1, 11)) == (2.0, 9.0)  # n = 10: order statistics 2 and 9
     assert E.median_ci(range(5)) == (-math.inf, math.inf)
+    assert E.robust_sd(np.array([1.0, 2.0, 3.0, 4.0, 100.0])) == pytest.approx(1.4826)  # MAD 1: the outlier aside
     assert E.chi2_band(1) == pytest.approx((0.2158, 9.348), abs=1e-3)
     assert E.chi2_band(50) == pytest.approx((2.360, 3.716), abs=1e-3)
     assert E.exact_mcnemar_p([True] * 6, [False] * 6) == pytest.approx(2 / 64)

@@ -1066,6 +1066,14 @@ def _finite(v: Any) -> bool:
     return v is not None and bool(np.isfinite(v))
 
 
+MAD_TO_SIGMA = 1.4826  # σ of a normal distribution per median absolute deviation
+
+
+def robust_sd(v: np.ndarray) -> float:
+    """1.4826 times the median absolute deviation: the s.d. of a sample's Gaussian core, outliers aside."""
+    return float(MAD_TO_SIGMA * np.median(np.abs(v - np.median(v))))
+
+
 def median_ci(x: Iterable[float], conf: float = 0.95) -> tuple[float, float]:
     """Distribution-free confidence interval of the median from order statistics.
 
